@@ -1,0 +1,498 @@
+"""The two-stage fine-tuning switch, decided from the evaluation curve.
+
+GP2E's second stage (paper section IV-D) reloads the best stage-one checkpoint and continues with the
+batch size × 0.8 and the updates per round × 0.9. The paper picks the moment by hand from curves such
+as its Fig. 5; this controller picks it from the success rates the evaluator reports. It is pure logic
+(no Ray, no torch): the learner feeds it one ``EvalResult`` per evaluated version and acts on the
+``Decision`` it returns.
+
+Rules, per stage:
+
+* New peak: a rate above the current peak by more than ``margin`` *and* by more than the noise band.
+  The peak is a reference that only moves on a new peak, so a slow rise accumulates until it counts,
+  and an estimate a little above the peak by luck does not reset the patience count.
+* Plateau: ``patience`` evaluations in a row without a new peak.
+* Drop past the peak: ``drop_k`` evaluations in a row below the best rate by more than the noise band.
+* The noise band between two estimates is ``noise_z`` times their combined standard error,
+  sqrt(se_a² + se_b²), each error taken after adding one success and one failure (Agresti-Caffo), so
+  it never collapses to zero at 0/n or n/n or for a handful of episodes.
+* No plateau or drop decision before ``min_evals`` evaluations in the stage (counting still runs).
+
+Stage two starts with its peak at the reloaded stage-one best, not empty: the stage begins from those
+weights, so its question is whether it beats them. An empty peak would make the first, possibly
+noisier, stage-two estimate the reference, and a stage two that never reaches the stage-one best
+would then look like a healthy plateau instead of a stage that did not help. The best over both
+stages is tracked throughout; it is the run's final artifact.
+
+Contract with the learner: versions arrive once each, in increasing order within a stage; ``step`` counts
+every update of the run and is not rewound by the reload. Results of stage-one versions that arrive
+after the switch (the evaluator is asynchronous) only count for the best checkpoint. Every decision
+is appended to a JSON-lines log with its reason, the numbers behind it and the controller's state, so
+``Controller.resume`` continues a crashed run with the same history.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from evaluator.stats import adjusted_standard_error
+
+logger = logging.getLogger(__name__)
+
+Action = Literal["continue", "switch_to_stage_two", "stop"]
+STATE_FORMAT = 1
+
+
+@dataclass
+class ControllerConfig:
+    """When to switch to stage two and when to stop; the ``[controller]`` table of a run config."""
+
+    margin: float = 0.02
+    """Smallest rise over the peak that counts as a new peak (it must also clear the noise band)."""
+    patience: int = 5
+    """Evaluations in a row without a new peak that make a plateau."""
+    drop_k: int = 3
+    """Evaluations in a row below the best by more than the noise band that make a drop past the peak."""
+    noise_z: float = 1.0
+    """Width of the noise band in combined standard errors."""
+    min_evals: int = 3
+    """Evaluations in a stage before a plateau or drop may end it."""
+    batch_scale: float = 0.8
+    """Stage-two batch size = stage-one batch size × this (paper: 0.8)."""
+    updates_scale: float = 0.9
+    """Stage-two updates per round = stage-one updates per round × this (paper: 0.9)."""
+    reset_optimizer: bool = False
+    """True: stage two starts with fresh optimizer state; False: keep the state saved with the checkpoint."""
+    stage_one_max_steps: int | None = None
+    """Switch at this run step even without a plateau or drop."""
+    stage_two_max_steps: int | None = None
+    """Stop after this many steps of stage two, counted from the step of the switching evaluation."""
+    force_switch_at_eval: int | None = None
+    """Switch at this stage-one evaluation at the latest (end-to-end tests)."""
+    two_stage: bool = True
+    """False: a stage-one plateau, drop or budget stops the run (the paper's ablations without #F)."""
+
+    def __post_init__(self) -> None:
+        at_least_one = {"patience": self.patience, "drop_k": self.drop_k, "min_evals": self.min_evals}
+        for name, value in at_least_one.items():
+            if value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}")
+        optional_positive = {
+            "stage_one_max_steps": self.stage_one_max_steps,
+            "stage_two_max_steps": self.stage_two_max_steps,
+            "force_switch_at_eval": self.force_switch_at_eval,
+        }
+        for name, value in optional_positive.items():
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be at least 1 when given, got {value}")
+        if not 0.0 <= self.margin < 1.0:
+            raise ValueError(f"margin must lie in [0, 1), got {self.margin}")
+        if self.noise_z < 0.0:
+            raise ValueError(f"noise_z must not be negative, got {self.noise_z}")
+        for name, value in {"batch_scale": self.batch_scale, "updates_scale": self.updates_scale}.items():
+            if value <= 0.0:
+                raise ValueError(f"{name} must be positive, got {value}")
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Success count of one evaluated version, as the evaluator reports it."""
+
+    version: int
+    step: int
+    stage: int
+    successes: int
+    episodes: int
+
+    def __post_init__(self) -> None:
+        if self.stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {self.stage}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
+        if not 0 <= self.successes <= self.episodes:
+            raise ValueError(f"successes must lie in 0..{self.episodes}, got {self.successes}")
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.episodes
+
+    def describe(self) -> str:
+        return f"{self.success_rate:.2f} ({self.successes}/{self.episodes}) at version {self.version}"
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the learner does next. The reload and stage-two settings are set only for a switch."""
+
+    action: Action
+    reason: str
+    reload_version: int | None = None
+    reload_step: int | None = None
+    batch_size: int | None = None
+    updates_per_round: int | None = None
+    reset_optimizer: bool | None = None
+
+
+def scaled(value: int, scale: float) -> int:
+    """``value × scale`` rounded to the nearest integer (halves up), at least 1."""
+    return max(1, math.floor(value * scale + 0.5))
+
+
+def read_log(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a decision log; a torn last line (a crash mid-write) is left out."""
+    return _read_log(Path(path))[0]
+
+
+def _read_log(path: Path) -> tuple[list[dict[str, Any]], int]:
+    """Records and the byte length of the committed part (every line up to its newline)."""
+    if not path.exists():
+        return [], 0
+    data = path.read_bytes()
+    committed = data.rfind(b"\n") + 1
+    records = []
+    for number, line in enumerate(data[:committed].splitlines(), start=1):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: line {number} is not a JSON record ({exc})") from None
+    return records, committed
+
+
+class Controller:
+    """Turns the sequence of evaluation results into continue / switch / stop decisions."""
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        batch_size: int,
+        updates_per_round: int,
+        log_path: str | Path | None = None,
+    ) -> None:
+        """``batch_size`` and ``updates_per_round`` are stage one's; the switch scales them."""
+        if batch_size < 1 or updates_per_round < 1:
+            raise ValueError(
+                f"batch_size and updates_per_round must be at least 1, got {batch_size}, {updates_per_round}"
+            )
+        self.config = config
+        self._log_path = Path(log_path) if log_path is not None else None
+        if self._log_path is not None and _read_log(self._log_path)[0]:
+            raise ValueError(f"{self._log_path} already holds decisions; use Controller.resume to continue")
+        self._batch_size = batch_size
+        self._updates_per_round = updates_per_round
+        self._stage = 1
+        self._stopped = False
+        self._peak: EvalResult | None = None
+        self._best: EvalResult | None = None
+        self._evals_in_stage = 0
+        self._evals_since_peak = 0
+        self._consecutive_drops = 0
+        self._last_by_stage: dict[int, EvalResult] = {}
+        self._stage_two_origin_step: int | None = None
+        self._history: list[dict[str, Any]] = []
+
+    @classmethod
+    def resume(
+        cls, config: ControllerConfig, batch_size: int, updates_per_round: int, log_path: str | Path
+    ) -> Controller:
+        """Rebuild the controller from its decision log (empty or missing: a fresh one) and keep appending.
+
+        The state comes from the last committed record, not from replaying the results, so the decisions
+        the learner already acted on stand even if the config changed between the runs.
+        """
+        log_path = Path(log_path)
+        records, committed = _read_log(log_path)
+        if log_path.exists() and log_path.stat().st_size != committed:
+            with open(log_path, "r+b") as log:
+                log.truncate(committed)
+        controller = cls(config, batch_size, updates_per_round)
+        if records:
+            controller.load_state_dict({**records[-1]["state"], "history": records})
+        controller._log_path = log_path
+        return controller
+
+    @property
+    def stage(self) -> int:
+        return self._stage
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped
+
+    @property
+    def best(self) -> EvalResult | None:
+        """Highest success rate seen over both stages (earliest on ties): the run's final artifact."""
+        return self._best
+
+    @property
+    def peak(self) -> EvalResult | None:
+        """The current stage's reference for new peaks and plateaus."""
+        return self._peak
+
+    @property
+    def batch_size(self) -> int:
+        return self._batch_size
+
+    @property
+    def updates_per_round(self) -> int:
+        return self._updates_per_round
+
+    @property
+    def history(self) -> list[dict[str, Any]]:
+        """Every record written so far (the lines of the decision log), oldest first."""
+        return copy.deepcopy(self._history)
+
+    def observe(self, result: EvalResult) -> Decision:
+        """Take one evaluation result and decide; the decision is logged before it is returned."""
+        self._check_order(result)
+        self._last_by_stage[result.stage] = result
+        if self._stopped or result.stage < self._stage:
+            decision, numbers = self._observe_outside_stage(result), {}
+        else:
+            decision, numbers = self._observe_in_stage(result)
+        self._record(result, decision, numbers)
+        return decision
+
+    def _check_order(self, result: EvalResult) -> None:
+        if result.stage > self._stage:
+            raise ValueError(
+                f"version {result.version} is reported as stage {result.stage}, but the controller "
+                f"is in stage {self._stage}"
+            )
+        last = self._last_by_stage.get(result.stage)
+        if last is not None and result.version <= last.version:
+            raise ValueError(
+                f"version {result.version} arrived after version {last.version} of stage {result.stage}; "
+                "each version must be observed once, in increasing order"
+            )
+        if last is not None and result.step < last.step:
+            raise ValueError(f"step {result.step} of version {result.version} is before step {last.step}")
+        origin = self._stage_two_origin_step
+        if result.stage == 2 and origin is not None and result.step < origin:
+            raise ValueError(
+                f"stage-two step {result.step} is before the switch at step {origin}; "
+                "steps must count every update of the run and not rewind at the reload"
+            )
+
+    def _observe_outside_stage(self, result: EvalResult) -> Decision:
+        """A late stage-one result or any result after the stop: it can only change the best."""
+        became_best = self._update_best(result)
+        note = " and is the new best" if became_best else ""
+        if self._stopped:
+            return Decision("stop", f"run already stopped; {result.describe()} was recorded{note}")
+        return Decision(
+            "continue",
+            f"late stage-one result {result.describe()} counts only for the best checkpoint{note}",
+        )
+
+    def _observe_in_stage(self, result: EvalResult) -> tuple[Decision, dict[str, Any]]:
+        config = self.config
+        rate = result.success_rate
+        previous_peak = self._peak
+        self._evals_in_stage += 1
+        numbers: dict[str, Any] = {"success_rate": rate}
+        if previous_peak is None:
+            new_peak = True
+        else:
+            peak_band = self._noise_band(previous_peak, result)
+            new_peak_above = previous_peak.success_rate + max(config.margin, peak_band)
+            drop_band = self._noise_band(self._best, result)
+            drop_below = self._best.success_rate - drop_band
+            new_peak = rate > new_peak_above
+            self._consecutive_drops = self._consecutive_drops + 1 if rate < drop_below else 0
+            numbers |= {"new_peak_above": new_peak_above, "drop_below": drop_below, "drop_band": drop_band}
+        if new_peak:
+            self._peak = result
+            self._evals_since_peak = 0
+        else:
+            self._evals_since_peak += 1
+        progress = self._describe_progress(result, previous_peak, numbers)
+        self._update_best(result)
+        numbers |= {
+            "evals_in_stage": self._evals_in_stage,
+            "evals_since_peak": self._evals_since_peak,
+            "consecutive_drops": self._consecutive_drops,
+        }
+        trigger = self._trigger(result, numbers)
+        if trigger is None:
+            if self._evals_in_stage < config.min_evals:
+                progress += f"; decisions wait for {config.min_evals} evaluations in this stage"
+            return Decision("continue", f"stage {self._stage}: {progress}"), numbers
+        if self._stage == 1 and config.two_stage:
+            return self._switch(result, trigger), numbers
+        return self._stop(trigger), numbers
+
+    def _describe_progress(
+        self, result: EvalResult, previous_peak: EvalResult | None, numbers: dict[str, Any]
+    ) -> str:
+        """One sentence on where ``result`` stands, with the thresholds it was held against."""
+        if previous_peak is None:
+            return f"first evaluation: {result.describe()} is the peak"
+        needed = numbers["new_peak_above"]
+        if self._peak is result:
+            gain = result.success_rate - previous_peak.success_rate
+            text = (
+                f"new peak {result.describe()}, {gain:+.2f} over {previous_peak.describe()} "
+                f"(needed > {needed:.2f})"
+            )
+        else:
+            text = (
+                f"{result.describe()}: no new peak for {self._evals_since_peak} of {self.config.patience} "
+                f"evaluations (peak {previous_peak.describe()}; a new peak needs > {needed:.2f})"
+            )
+        if self._consecutive_drops:
+            shortfall = self._best.success_rate - result.success_rate
+            text += (
+                f"; below the best {self._best.describe()} by {shortfall:.2f}, more than the noise "
+                f"{numbers['drop_band']:.2f}, for {self._consecutive_drops} of {self.config.drop_k} "
+                "evaluations"
+            )
+        return text
+
+    def _trigger(self, result: EvalResult, numbers: dict[str, Any]) -> str | None:
+        """The reason the current stage ends at this result, or None."""
+        config = self.config
+        if self._stage == 1:
+            forced_at = config.force_switch_at_eval
+            if forced_at is not None and self._evals_in_stage >= forced_at:
+                return f"forced by force_switch_at_eval={forced_at} at evaluation {self._evals_in_stage}"
+            if config.stage_one_max_steps is not None and result.step >= config.stage_one_max_steps:
+                return f"stage-one step budget reached: step {result.step} >= {config.stage_one_max_steps}"
+        elif config.stage_two_max_steps is not None:
+            steps_in_stage = result.step - self._stage_two_origin_step
+            if steps_in_stage >= config.stage_two_max_steps:
+                return (
+                    f"stage-two step budget reached: {steps_in_stage} steps since the switch at step "
+                    f"{self._stage_two_origin_step} (budget {config.stage_two_max_steps})"
+                )
+        if self._evals_in_stage < config.min_evals:
+            return None
+        if self._consecutive_drops >= config.drop_k:
+            shortfall = self._best.success_rate - result.success_rate
+            return (
+                f"drop past the peak: {self._consecutive_drops} evaluations in a row below the best "
+                f"{self._best.describe()} by more than the noise band (latest {result.describe()}, "
+                f"{shortfall:.2f} below, noise {numbers['drop_band']:.2f})"
+            )
+        if self._evals_since_peak >= config.patience:
+            return (
+                f"plateau: no new peak for {self._evals_since_peak} evaluations "
+                f"(peak {self._peak.describe()} of stage {self._peak.stage}; latest {result.describe()}, "
+                f"a new peak needed > {numbers['new_peak_above']:.2f})"
+            )
+        return None
+
+    def _switch(self, result: EvalResult, trigger: str) -> Decision:
+        reload = self._best
+        batch_size = scaled(self._batch_size, self.config.batch_scale)
+        updates = scaled(self._updates_per_round, self.config.updates_scale)
+        optimizer = "fresh optimizer state" if self.config.reset_optimizer else "optimizer state kept"
+        reason = (
+            f"switch to stage two, {trigger}: reload version {reload.version} (step {reload.step}, "
+            f"{reload.success_rate:.2f}), batch size {self._batch_size} -> {batch_size}, updates per round "
+            f"{self._updates_per_round} -> {updates}, {optimizer}"
+        )
+        self._stage = 2
+        self._batch_size, self._updates_per_round = batch_size, updates
+        self._peak = reload
+        self._evals_in_stage = self._evals_since_peak = self._consecutive_drops = 0
+        self._stage_two_origin_step = result.step
+        return Decision(
+            "switch_to_stage_two",
+            reason,
+            reload_version=reload.version,
+            reload_step=reload.step,
+            batch_size=batch_size,
+            updates_per_round=updates,
+            reset_optimizer=self.config.reset_optimizer,
+        )
+
+    def _stop(self, trigger: str) -> Decision:
+        self._stopped = True
+        best = self._best
+        return Decision(
+            "stop",
+            f"stop in stage {self._stage}, {trigger}; final artifact: version {best.version} "
+            f"(step {best.step}, stage {best.stage}, {best.success_rate:.2f})",
+        )
+
+    def _noise_band(self, reference: EvalResult, result: EvalResult) -> float:
+        combined = math.hypot(
+            adjusted_standard_error(reference.successes, reference.episodes),
+            adjusted_standard_error(result.successes, result.episodes),
+        )
+        return self.config.noise_z * combined
+
+    def _update_best(self, result: EvalResult) -> bool:
+        if self._best is None or result.success_rate > self._best.success_rate:
+            self._best = result
+            return True
+        return False
+
+    def _record(self, result: EvalResult, decision: Decision, numbers: dict[str, Any]) -> None:
+        record = {
+            "time": time.time(),
+            "result": dataclasses.asdict(result),
+            "decision": dataclasses.asdict(decision),
+            "numbers": numbers,
+            "state": self._snapshot(),
+        }
+        if self._log_path is not None:
+            with open(self._log_path, "a", encoding="utf-8") as log:
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                os.fsync(log.fileno())
+        self._history.append(record)
+        logger.info("controller: %s (%s)", decision.action, decision.reason)
+
+    def _snapshot(self) -> dict[str, Any]:
+        def plain(result: EvalResult | None) -> dict[str, int] | None:
+            return dataclasses.asdict(result) if result is not None else None
+
+        return {
+            "format": STATE_FORMAT,
+            "stage": self._stage,
+            "stopped": self._stopped,
+            "batch_size": self._batch_size,
+            "updates_per_round": self._updates_per_round,
+            "peak": plain(self._peak),
+            "best": plain(self._best),
+            "evals_in_stage": self._evals_in_stage,
+            "evals_since_peak": self._evals_since_peak,
+            "consecutive_drops": self._consecutive_drops,
+            "last_by_stage": {str(stage): plain(last) for stage, last in self._last_by_stage.items()},
+            "stage_two_origin_step": self._stage_two_origin_step,
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue, as JSON-compatible plain data (for checkpoints)."""
+        return {**self._snapshot(), "history": copy.deepcopy(self._history)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from ``state_dict()`` output; the config stays the one this controller was built with."""
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"controller state has format {state.get('format')!r}, expected {STATE_FORMAT}")
+
+        def result(data: dict[str, int] | None) -> EvalResult | None:
+            return EvalResult(**data) if data is not None else None
+
+        self._stage = state["stage"]
+        self._stopped = state["stopped"]
+        self._batch_size = state["batch_size"]
+        self._updates_per_round = state["updates_per_round"]
+        self._peak = result(state["peak"])
+        self._best = result(state["best"])
+        self._evals_in_stage = state["evals_in_stage"]
+        self._evals_since_peak = state["evals_since_peak"]
+        self._consecutive_drops = state["consecutive_drops"]
+        self._last_by_stage = {int(stage): result(last) for stage, last in state["last_by_stage"].items()}
+        self._stage_two_origin_step = state["stage_two_origin_step"]
+        self._history = copy.deepcopy(state["history"])

@@ -1,0 +1,52 @@
+"""Policy configuration: which backbone, and the GP2E options where the paper leaves a choice open.
+
+The field names are the keys of the ``[policy]`` and ``[policy.gp2e]`` TOML tables.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class GP2EConfig:
+    """Options of the guided self-attention backbone; see ``common.policy.gp2e`` for each reading."""
+
+    # C of Eq. 2 is concat(P1, P2, P3) = 198 channels; "p2_p3_p4" is the text's "704 channels" reading.
+    fusion: Literal["p1_p2_p3", "p2_p3_p4"] = "p1_p2_p3"
+    # d_k of Eq. 4: width of the learned query/key projections (summed over heads).
+    key_dim: int = 32
+    # Width of the value projection of C, i.e. of G (summed over heads).
+    value_dim: int = 64
+    num_heads: int = 1
+    # B of Eq. 4: "fourier" folds a learned Fourier series of the points' offset into Q and K (no N x N
+    # tensor); "mlp" runs a tiny MLP on every pairwise offset (exact but N^2 work and memory per chunk);
+    # "none" drops B.
+    position_bias: Literal["fourier", "mlp", "none"] = "fourier"
+    fourier_frequencies: int = 16
+    # Initial frequency spread in radians per metre; 10 means wavelengths of roughly half a metre.
+    fourier_init_scale: float = 10.0
+    mlp_hidden: int = 16
+    # Queries per chunk for the "mlp" bias, bounding its N x N working set to query_chunk x N.
+    query_chunk: int = 256
+
+    def __post_init__(self) -> None:
+        for name in ("key_dim", "value_dim", "num_heads", "fourier_frequencies", "mlp_hidden", "query_chunk"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("key_dim", "value_dim"):
+            width = getattr(self, name)
+            if width % self.num_heads:
+                raise ValueError(f"{name}={width} is not a multiple of num_heads={self.num_heads}")
+
+
+@dataclass
+class PolicyConfig:
+    backbone: Literal["pointnet", "gp2e"] = "pointnet"
+    head_hidden: list[int] = field(default_factory=lambda: [256, 256])
+    gp2e: GP2EConfig = field(default_factory=GP2EConfig)
+
+    def __post_init__(self) -> None:
+        if not self.head_hidden or min(self.head_hidden) < 1:
+            raise ValueError(f"head_hidden must list positive widths, got {self.head_hidden}")

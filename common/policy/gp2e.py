@@ -1,0 +1,207 @@
+"""GP2E: the guided self-attention point-cloud backbone of the paper, equations (2)-(4).
+
+    P1 = cat(xyz, rgb)                                  (B, N, 6)
+    P2, P3, P4 = pointwise 6->64->128->512, each LayerNorm + ReLU
+    C  = concat(P1, P2, P3)                             (Eq. 2, 198 channels)
+    G  = softmax(Q_C K_P^T / sqrt(d_k) + B) V_C         (Eq. 4, attention across the N points)
+    feature = max over points of concat(G, P4)          (Eq. 3; the state and the head follow it)
+
+The paper leaves several things open. The readings implemented here, and why:
+
+1. Width of C. Eq. 2 concatenates P1, P2, P3 (6 + 64 + 128 = 198 channels); the prose says C "contains
+   704 channels", which is concat(P2, P3, P4). Default ``fusion = "p1_p2_p3"``: the equation is the
+   precise statement, it matches the authors' own compiled variant, and it keeps P4 out of both sides
+   of the attention. ``fusion = "p2_p3_p4"`` gives the 704-channel reading.
+2. Which feature feeds which role. Q and V come from C and K from P4, as Eq. 4 and the text say (the
+   released compiled file has it the other way round). C and P4 differ in width, so Q, K, V are learned
+   linear projections (no bias; a key bias cancels in the softmax): Q and K to ``key_dim`` = d_k, V to
+   ``value_dim``, the width of G. Single head by default, since Eq. 4 has one d_k.
+3. What is attended over. Softmax over the N points (an N x N map per head), the reading under which
+   Eq. 4 can relate far-apart points, which is the module's stated purpose. No output projection,
+   residual or normalisation after G: Eq. 4 has none.
+4. Similarity. The prose speaks of "cosine similarities"; Eq. 4 is a scaled dot product, implemented as
+   written. Normalised vectors would bound the logits to [-1, 1] / sqrt(d_k) and give a near-uniform
+   softmax unless a temperature were added that the paper does not mention.
+5. The relative position bias B. The cited bias [28] (Swin) is a learned per-head value indexed by the
+   offset of two tokens on a grid; points have no grid, so B_ij is a learned function of the offset
+   x_i - x_j of the two points' xyz (P1's first three channels, in the observation frame):
+   - ``"fourier"`` (default): b_h(d) = sum_m a_hm cos(w_m . d) + c_hm sin(w_m . d), with learned
+     frequencies w_m (M x 3) and per-head amplitudes. By cos(u - v) = cos u cos v + sin u sin v and
+     sin(u - v) = sin u cos v - cos u sin v this is exactly phi_q(x_i) . phi_k(x_j) with 2M features
+     per point, so B is appended to the queries and keys as 2M extra columns. Nothing of size N x N is
+     ever built: the fused attention kernel runs without a mask in O(N d) memory, and B costs 2M
+     columns of the QK^T product. It is translation invariant and smooth, like a relative-position
+     table, and any N works.
+   - ``"mlp"``: b_h(d) = W2 ReLU(W1 d + b1) + b2, exact for any function class an MLP covers, but it
+     needs the B x H x N x N bias as a float ``attn_mask`` (1.47 GB per fp32 map at N = 1200, batch
+     256). It is computed per chunk of ``query_chunk`` queries (the first layer is factorised as
+     W1 x_i - W1 x_j, so only the ReLU and W2 run on pairs) and recomputed in the backward pass, so
+     the live working set is query_chunk x N x mlp_hidden per sample. Measured on 2 CPU cores it is
+     several times slower than ``"fourier"``; it is there to check that the factorised form is enough.
+   - ``"none"``: no bias (the ablation).
+6. Eq. 3 writes pi(s) = max(concat(G, P4)). The max is over points and per channel, so it equals
+   concat(max G, max P4) and the concatenation is never materialised. The state vector and the
+   baseline's head then produce the action, as for PointNet; the equation leaves them implicit.
+7. Any point count N: nothing is sized by N (the compiled variant's Linear(1200, 3600) over the point
+   axis fixed N at 1200). Goal points (rgb = -1) go through like any other point.
+
+q, k and v are zero-padded to one head width when their widths differ, because the fused CPU attention
+kernel only takes equal widths and otherwise falls back to a much slower unfused path; zero columns
+change neither the logits nor the kept outputs. The defaults (d_k 32 + 2 x 16 Fourier columns = 64 =
+value width) need no padding.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from common.policy.config import GP2EConfig
+from common.policy.pointnet import POINT_CHANNELS, PointwiseBlock, max_over_points, point_features
+
+P2_CHANNELS, P3_CHANNELS, P4_CHANNELS = 64, 128, 512
+FUSED_CHANNELS = {
+    "p1_p2_p3": POINT_CHANNELS + P2_CHANNELS + P3_CHANNELS,
+    "p2_p3_p4": P2_CHANNELS + P3_CHANNELS + P4_CHANNELS,
+}
+POSITION_BIAS_INIT_STD = 0.02
+
+
+def fused_attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """scaled_dot_product_attention with q/k or v zero-padded to one width so the fused kernels apply."""
+    qk_width, v_width = q.shape[-1], v.shape[-1]
+    if qk_width < v_width:
+        q = F.pad(q, (0, v_width - qk_width))
+        k = F.pad(k, (0, v_width - qk_width))
+    elif v_width < qk_width:
+        v = F.pad(v, (0, qk_width - v_width))
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=scale)[..., :v_width]
+
+
+class FourierRelativeBias(nn.Module):
+    """b_h(x_i - x_j) as a learned Fourier series, returned as query and key columns whose dot is B."""
+
+    def __init__(self, num_heads: int, num_frequencies: int, init_scale: float) -> None:
+        super().__init__()
+        self.frequencies = nn.Parameter(torch.randn(num_frequencies, 3) * init_scale)
+        self.cos_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * POSITION_BIAS_INIT_STD)
+        self.sin_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * POSITION_BIAS_INIT_STD)
+
+    @property
+    def width(self) -> int:
+        return 2 * self.frequencies.shape[0]
+
+    def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """xyz (B, N, 3) -> query columns (B, H, N, 2M) and key columns (B, H, N, 2M)."""
+        phase = (xyz.float() @ self.frequencies.t()).unsqueeze(1)  # (B, 1, N, M)
+        cos, sin = phase.cos(), phase.sin()
+        a = self.cos_amplitude[None, :, None, :]
+        c = self.sin_amplitude[None, :, None, :]
+        query_columns = torch.cat([a * cos + c * sin, a * sin - c * cos], dim=-1)
+        key_columns = torch.cat([cos, sin], dim=-1).expand(-1, a.shape[1], -1, -1)
+        return query_columns, key_columns
+
+    def dense(self, xyz: torch.Tensor) -> torch.Tensor:
+        """The same bias as an explicit (B, H, N, N) tensor; for tests and inspection only."""
+        offset = xyz[:, :, None, :] - xyz[:, None, :, :]
+        phase = (offset @ self.frequencies.t()).unsqueeze(1)  # (B, 1, N, N, M)
+        a = self.cos_amplitude[None, :, None, None, :]
+        c = self.sin_amplitude[None, :, None, None, :]
+        return (a * phase.cos() + c * phase.sin()).sum(-1)
+
+
+class MLPRelativeBias(nn.Module):
+    """b_h(x_i - x_j) = W2 ReLU(W1 (x_i - x_j) + b1) + b2, evaluated for a block of queries."""
+
+    def __init__(self, num_heads: int, hidden: int) -> None:
+        super().__init__()
+        self.first = nn.Linear(3, hidden)
+        self.second = nn.Linear(hidden, num_heads)
+
+    def forward(self, query_xyz: torch.Tensor, key_xyz: torch.Tensor) -> torch.Tensor:
+        """(B, Q, 3), (B, N, 3) -> bias (B, H, Q, N)."""
+        query_part = self.first(query_xyz)  # W1 x_i + b1
+        key_part = F.linear(key_xyz, self.first.weight)  # W1 x_j
+        hidden = F.relu(query_part[:, :, None, :] - key_part[:, None, :, :])
+        return self.second(hidden).permute(0, 3, 1, 2)
+
+
+class GP2E(nn.Module):
+    """(xyz, rgb) of shape (B, N, 3) each -> global feature (B, value_dim + 512)."""
+
+    def __init__(self, config: GP2EConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or GP2EConfig()
+        self.p2 = PointwiseBlock(POINT_CHANNELS, P2_CHANNELS)
+        self.p3 = PointwiseBlock(P2_CHANNELS, P3_CHANNELS)
+        self.p4 = PointwiseBlock(P3_CHANNELS, P4_CHANNELS)
+        fused = FUSED_CHANNELS[config.fusion]
+        self.query = nn.Linear(fused, config.key_dim, bias=False)
+        self.key = nn.Linear(P4_CHANNELS, config.key_dim, bias=False)
+        self.value = nn.Linear(fused, config.value_dim, bias=False)
+        self.num_heads = config.num_heads
+        self.scale = 1.0 / math.sqrt(config.key_dim // config.num_heads)
+        self.position_bias: FourierRelativeBias | MLPRelativeBias | None = None
+        if config.position_bias == "fourier":
+            self.position_bias = FourierRelativeBias(
+                config.num_heads, config.fourier_frequencies, config.fourier_init_scale
+            )
+        elif config.position_bias == "mlp":
+            self.position_bias = MLPRelativeBias(config.num_heads, config.mlp_hidden)
+        self.feature_dim = config.value_dim + P4_CHANNELS
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, N, H * d) -> (B, H, N, d)."""
+        batch, points, _ = x.shape
+        return x.view(batch, points, self.num_heads, -1).transpose(1, 2)
+
+    def _attend_mlp_chunk(
+        self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, query_xyz: torch.Tensor, xyz: torch.Tensor
+    ) -> torch.Tensor:
+        bias = self.position_bias(query_xyz, xyz).to(q.dtype)
+        return fused_attention(q, k, v, self.scale, bias)
+
+    def attention(self, c: torch.Tensor, p4: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        """Eq. 4: G (B, N, value_dim) from C (queries, values) and P4 (keys)."""
+        q, k, v = self._heads(self.query(c)), self._heads(self.key(p4)), self._heads(self.value(c))
+        if isinstance(self.position_bias, FourierRelativeBias):
+            query_columns, key_columns = self.position_bias(xyz)
+            # Pre-multiplied by 1/scale so that the kernel's scaling leaves B itself in the logits.
+            q = torch.cat([q, (query_columns / self.scale).to(q.dtype)], dim=-1)
+            k = torch.cat([k, key_columns.to(k.dtype)], dim=-1)
+            g = fused_attention(q, k, v, self.scale)
+        elif isinstance(self.position_bias, MLPRelativeBias):
+            chunk = self.config.query_chunk
+            blocks = []
+            for start in range(0, q.shape[2], chunk):
+                args = (q[:, :, start : start + chunk], k, v, xyz[:, start : start + chunk], xyz)
+                if torch.is_grad_enabled():
+                    blocks.append(checkpoint(self._attend_mlp_chunk, *args, use_reentrant=False))
+                else:
+                    blocks.append(self._attend_mlp_chunk(*args))
+            g = torch.cat(blocks, dim=2)
+        else:
+            g = fused_attention(q, k, v, self.scale)
+        return g.transpose(1, 2).flatten(2)
+
+    def encode_points(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point G (B, N, value_dim) and P4 (B, N, 512), before the max of Eq. 3."""
+        p1 = point_features(xyz, rgb)
+        p2 = self.p2(p1)
+        p3 = self.p3(p2)
+        p4 = self.p4(p3)
+        if self.config.fusion == "p1_p2_p3":
+            c = torch.cat([p1, p2, p3], dim=-1)
+        else:
+            c = torch.cat([p2, p3, p4], dim=-1)
+        return self.attention(c, p4, xyz), p4
+
+    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+        g, p4 = self.encode_points(xyz, rgb)
+        return torch.cat([max_over_points(g), max_over_points(p4)], dim=-1)

@@ -1,0 +1,489 @@
+"""Run ManiSkill2 0.5.3's soft-body (MPM) tasks on a machine without a GPU.
+
+ManiSkill2 writes its MPM code for CUDA only. This module removes each obstacle without editing the
+installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements behind each step):
+
+* rendering: SAPIEN 2 runs on Mesa's lavapipe once a small Vulkan layer of ours (``native/``) fakes the
+  ``VK_KHR_external_semaphore_fd`` extension it insists on;
+* physics: a CPU-only build of ManiSkill2's bundled Warp 0.3.1 fork (``warp_maniskill``), compiled into
+  our cache from a patched copy of its native sources: stubs for two device-only symbols and the fix
+  of a real bug in the CPU trilinear SDF interpolation;
+* Python side, patched at run time: kernel cache and core library in our cache, kernels compiled as
+  inlined functions (2.7x faster), the ``alloc_host`` ctypes fix, ManiSkill2's hard-coded ``"cuda"``
+  sent to the CPU, particles uploaded to the renderer through SAPIEN's attribute API instead of a
+  CUDA-Vulkan shared buffer, and Pinch's CUDA-only Chamfer distance replaced by a KD-tree.
+
+``activate("cuda")`` applies none of the CPU patches: ManiSkill2's GPU code path stays as shipped.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import types
+from pathlib import Path
+
+import numpy as np
+
+CPU_PATH_VERSION = "1"
+SHIM_LAYER_NAME = "VK_LAYER_GP2E_external_semaphore_shim"
+SHIM_SOURCE = Path(__file__).parent / "native" / "external_semaphore_shim.c"
+SETUP_COMMAND = "bash deploy/setup.sh"
+
+
+class CpuPathError(RuntimeError):
+    """The CPU path cannot run on this machine; the message says which setup step fixes it."""
+
+
+def cache_root() -> Path:
+    """Project cache (kernels, shaders, SDFs, native builds): $GP2E_CACHE_DIR or ~/.cache/gp2e."""
+    configured = os.environ.get("GP2E_CACHE_DIR")
+    if configured:
+        return Path(configured).expanduser().resolve()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "gp2e"
+
+
+def vulkan_layer_dir() -> Path:
+    return cache_root() / "vulkan-layer"
+
+
+def warp_cpu_dir() -> Path:
+    """Root of our Warp CPU build; Warp's kernel cache lives here too, next to the patched headers."""
+    return cache_root() / f"warp-cpu-v{CPU_PATH_VERSION}"
+
+
+def warp_core_library() -> Path:
+    return warp_cpu_dir() / "lib" / "warp.so"
+
+
+def _installed_warp_dir() -> Path:
+    import importlib.util
+
+    spec = importlib.util.find_spec("warp_maniskill")
+    if spec is None or spec.origin is None:
+        raise CpuPathError(f"mani-skill2 0.5.3 (warp_maniskill) is not installed; run {SETUP_COMMAND}")
+    return Path(spec.origin).parent / "warp"
+
+
+def _run(cmd: list[str]) -> None:
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise CpuPathError(f"{' '.join(cmd[:2])} failed:\n{result.stderr[-4000:]}")
+
+
+def _publish_dir(staging: Path, target: Path) -> None:
+    """Replace ``target`` by the finished ``staging`` dir so readers never see a half-built one."""
+    if target.exists():
+        shutil.rmtree(target)
+    os.replace(staging, target)
+
+
+def build_vulkan_layer(force: bool = False) -> Path:
+    """Compile the extension shim layer and write its loader manifest; returns the layer dir."""
+    target = vulkan_layer_dir()
+    source_digest = hashlib.sha256(SHIM_SOURCE.read_bytes()).hexdigest()[:16]
+    stamp = target / "source.sha256"
+    if not force and stamp.is_file() and stamp.read_text() == source_digest:
+        return target
+    if shutil.which("gcc") is None:
+        raise CpuPathError(f"gcc is missing; run {SETUP_COMMAND}")
+    if not Path("/usr/include/vulkan/vk_layer.h").is_file():
+        raise CpuPathError(f"Vulkan headers (libvulkan-dev) are missing; run {SETUP_COMMAND}")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=".vulkan-layer-"))
+    library = staging / "libgp2e_external_semaphore_shim.so"
+    _run(["gcc", "-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wl,-Bsymbolic",
+          "-o", str(library), str(SHIM_SOURCE)])
+    manifest = (
+        "{\n"
+        '  "file_format_version": "1.1.2",\n'
+        '  "layer": {\n'
+        f'    "name": "{SHIM_LAYER_NAME}",\n'
+        '    "type": "GLOBAL",\n'
+        f'    "library_path": "./{library.name}",\n'
+        '    "api_version": "1.3.0",\n'
+        '    "implementation_version": "1",\n'
+        '    "description": "Advertises VK_KHR_external_semaphore_fd so SAPIEN 2 accepts lavapipe"\n'
+        "  }\n"
+        "}\n"
+    )
+    (staging / f"{SHIM_LAYER_NAME}.json").write_text(manifest)
+    (staging / "source.sha256").write_text(source_digest)
+    staging.chmod(0o755)
+    _publish_dir(staging, target)
+    return target
+
+
+# (file under native/, text that must appear exactly once, replacement, why)
+NATIVE_SOURCE_PATCHES = [
+    (
+        "dense_volume.h",
+        "return c0 * (1 - frac_w) + c1 * (1 - frac_w);",
+        "return c0 * (1 - frac_w) + c1 * frac_w;",
+        "trilinear interpolation weighted both z-slices by (1 - w); the GPU path uses texture hardware",
+    ),
+    (
+        "warp.cpp",
+        "#endif // WP_DISABLE_CUDA",
+        "uint64_t dense_volume_create_device(float*, uint64_t, uint64_t, uint64_t, int, const wp::vec3*,\n"
+        "                                    const wp::quat*, const wp::vec3*) { return 0; }\n"
+        "void dense_volume_destroy_device(uint64_t) {}\n"
+        "#endif // WP_DISABLE_CUDA",
+        "the CPU-only build lacks two device symbols that the Python side binds at load time",
+    ),
+]
+
+CPU_COMPILE_FLAGS = ["-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=1", "-fPIC", "--std=c++14"]
+
+
+def _patch_native_sources(native_dir: Path) -> None:
+    for name, old, new, _why in NATIVE_SOURCE_PATCHES:
+        path = native_dir / name
+        text = path.read_text()
+        if text.count(old) != 1:
+            raise CpuPathError(
+                f"{name} does not look like mani-skill2 0.5.3's warp sources (patch anchor not found once); "
+                "reinstall mani-skill2==0.5.3"
+            )
+        path.write_text(text.replace(old, new))
+
+
+def build_warp_cpu(force: bool = False) -> Path:
+    """Build the CPU-only Warp core library from a patched copy of the installed native sources."""
+    library = warp_core_library()
+    if library.is_file() and not force:
+        return library
+    if shutil.which("g++") is None:
+        raise CpuPathError(f"g++ is missing; run {SETUP_COMMAND}")
+    root = warp_cpu_dir()
+    root.mkdir(parents=True, exist_ok=True)
+    staging_native = Path(tempfile.mkdtemp(dir=root, prefix=".native-"))
+    shutil.rmtree(staging_native)
+    shutil.copytree(_installed_warp_dir() / "native", staging_native)
+    _patch_native_sources(staging_native)
+    object_file = staging_native / "warp.cpp.o"
+    _run(["g++", *CPU_COMPILE_FLAGS, f"-I{staging_native}", "-c", str(staging_native / "warp.cpp"),
+          "-o", str(object_file)])
+    staging_lib = root / ".warp.so.partial"
+    _run(["g++", "-shared", "-o", str(staging_lib), str(object_file)])
+    object_file.unlink()
+    _publish_dir(staging_native, root / "native")
+    library.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(staging_lib, library)
+    return library
+
+
+def prepare(force: bool = False) -> None:
+    """Build everything the CPU path needs into the project cache (setup runs this once)."""
+    build_vulkan_layer(force=force)
+    build_warp_cpu(force=force)
+
+
+def cuda_available() -> bool:
+    """True when a CUDA driver with at least one device is present (torch may be a CPU build)."""
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            return True
+    except ImportError:
+        pass
+    try:
+        libcuda = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return False
+    count = ctypes.c_int(0)
+    if libcuda.cuInit(0) != 0 or libcuda.cuDeviceGetCount(ctypes.byref(count)) != 0:
+        return False
+    return count.value > 0
+
+
+def resolve_sim_device(sim_device: str) -> str:
+    """Map ``cuda`` | ``cpu`` | ``auto`` to the device the simulator will use."""
+    if sim_device not in ("cuda", "cpu", "auto"):
+        raise ValueError(f"sim_device must be 'cuda', 'cpu' or 'auto', got {sim_device!r}")
+    if sim_device == "auto":
+        return "cuda" if cuda_available() else "cpu"
+    if sim_device == "cuda" and not cuda_available():
+        raise CpuPathError("sim_device='cuda' was asked for but this machine has no CUDA GPU; "
+                           "use sim_device='cpu' (or 'auto')")
+    return sim_device
+
+
+_active_device: str | None = None
+
+
+def active_device() -> str | None:
+    return _active_device
+
+
+def activate(sim_device: str) -> str:
+    """Prepare this process for soft-body envs on ``sim_device``; returns the resolved device.
+
+    The choice is per process: Warp and ManiSkill2's modules are shared, so a second call asking for
+    another device is refused rather than silently mixing GPU and CPU simulators.
+    """
+    global _active_device
+    device = resolve_sim_device(sim_device)
+    if _active_device is not None:
+        if _active_device != device:
+            raise CpuPathError(f"this process already simulates on {_active_device}; "
+                               f"start another process for sim_device={device!r}")
+        return device
+    _redirect_sdf_cache()
+    if device == "cpu":
+        _activate_cpu()
+    _active_device = device
+    return device
+
+
+def _configure_vulkan() -> None:
+    layer_dir = vulkan_layer_dir()
+    if not (layer_dir / f"{SHIM_LAYER_NAME}.json").is_file():
+        raise CpuPathError(f"the Vulkan shim layer is not built; run {SETUP_COMMAND}")
+    existing = [p for p in os.environ.get("VK_LAYER_PATH", "").split(os.pathsep) if p]
+    if str(layer_dir) not in existing:
+        os.environ["VK_LAYER_PATH"] = os.pathsep.join([str(layer_dir), *existing])
+    layers = [name for name in os.environ.get("VK_INSTANCE_LAYERS", "").split(os.pathsep) if name]
+    if SHIM_LAYER_NAME not in layers:
+        os.environ["VK_INSTANCE_LAYERS"] = os.pathsep.join([*layers, SHIM_LAYER_NAME])
+    shader_cache = cache_root() / "mesa-shaders"
+    shader_cache.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("MESA_SHADER_CACHE_DIR", str(shader_cache))
+    os.environ.setdefault("MESA_SHADER_CACHE_MAX_SIZE", "1G")
+
+
+def _import_bundled_warp() -> types.ModuleType:
+    """Import ManiSkill2's Warp fork the way ManiSkill2 does (as the top-level ``warp``)."""
+    warp_root = str(_installed_warp_dir().parent)
+    if warp_root not in sys.path:
+        sys.path.append(warp_root)
+    import warp
+    import warp.build
+    import warp.codegen
+    import warp.config
+
+    if getattr(warp.config, "version", None) != "0.3.1":
+        raise CpuPathError("the imported 'warp' is not ManiSkill2's bundled fork 0.3.1; "
+                           "uninstall warp-lang from this environment")
+    return warp
+
+
+def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify_fp=False, force=False):
+    """Replacement for warp.build.build_dll: compile a generated CPU kernel module against our headers."""
+    native_dir = warp_cpu_dir() / "native"
+    flags = list(CPU_COMPILE_FLAGS)
+    if verify_fp:
+        flags.append("-DWP_VERIFY_FP")
+    object_file = f"{cpp_path}.o"
+    _run(["g++", *flags, f"-I{native_dir}", "-c", str(cpp_path), "-o", object_file])
+    partial = f"{dll_path}.partial"
+    _run(["g++", "-shared", "-o", partial, object_file])
+    os.replace(partial, dll_path)
+
+
+INLINE = "static inline __attribute__((always_inline))"
+
+
+def _inline_cpu_templates(codegen: types.ModuleType) -> None:
+    """Let the compiler fuse each kernel body into its launch loop (Fill: 11 s -> 2.1 s per step)."""
+    if INLINE in codegen.cpu_kernel_template:
+        return
+    codegen.cpu_function_template = codegen.cpu_function_template.replace(
+        "static {return_type} {name}(", f"{INLINE} {{return_type}} {{name}}("
+    ).replace("static void adj_{name}(", f"{INLINE} void adj_{{name}}(")
+    codegen.cpu_kernel_template = codegen.cpu_kernel_template.replace(
+        "void {name}_cpu_kernel_forward(", f"{INLINE} void {{name}}_cpu_kernel_forward("
+    ).replace("void {name}_cpu_kernel_backward(", f"{INLINE} void {{name}}_cpu_kernel_backward(")
+
+
+def _patch_warp(warp: types.ModuleType) -> None:
+    library = warp_core_library()
+    if not library.is_file():
+        raise CpuPathError(f"ManiSkill2's Warp has no CPU build here yet; run {SETUP_COMMAND}")
+    warp.config.kernel_cache_dir = str(warp_cpu_dir())
+    load_dll = warp.build.load_dll
+
+    def load_our_core(dll_path):
+        if Path(dll_path).name == "warp.so" and Path(dll_path).parent.name == "bin":
+            return load_dll(str(library))
+        return load_dll(dll_path)
+
+    warp.build.load_dll = load_our_core
+    warp.build.build_dll = _compile_kernel_module
+    _inline_cpu_templates(warp.codegen)
+    warp.init()
+    runtime = warp.context.runtime
+    core_alloc_host = runtime.core.alloc_host
+    runtime.host_allocator.alloc_func = lambda num_bytes: core_alloc_host(ctypes.c_size_t(int(num_bytes)))
+
+
+class _WarpOnDevice(types.ModuleType):
+    """Stands in for ``warp`` inside ManiSkill2's MPM modules and sends their hard-coded "cuda" elsewhere."""
+
+    _DEVICE_FUNCTIONS = ("array", "empty", "zeros", "launch", "from_numpy", "empty_like", "zeros_like",
+                         "clone")
+
+    def __init__(self, warp: types.ModuleType, device: str):
+        super().__init__(warp.__name__)
+        self._warp = warp
+        self._device = device
+        for name in self._DEVICE_FUNCTIONS:
+            setattr(self, name, self._redirected(getattr(warp, name)))
+
+    def _redirected(self, function):
+        def call(*args, **kwargs):
+            if kwargs.get("device") == "cuda":
+                kwargs["device"] = self._device
+            return function(*args, **kwargs)
+
+        call.__doc__ = function.__doc__
+        return call
+
+    def __getattr__(self, name):
+        return getattr(self._warp, name)
+
+
+def _chamfer_distance_kdtree(xyz1, n1, xyz2, n2, dist1, dist2, index1, index2):
+    """CPU twin of warp.distance.compute_chamfer_distance: squared nearest distances both ways."""
+    from scipy.spatial import cKDTree
+
+    points1 = xyz1.numpy()[:n1]
+    points2 = xyz2.numpy()[:n2]
+    d12, i12 = cKDTree(points2).query(points1)
+    d21, i21 = cKDTree(points1).query(points2)
+    dist1.numpy()[:n1] = (d12**2).astype(np.float32)
+    dist2.numpy()[:n2] = (d21**2).astype(np.float32)
+    index1.numpy()[:n1] = i12
+    index2.numpy()[:n2] = i21
+
+
+def _patch_mpm_envs(warp: types.ModuleType) -> None:
+    from mani_skill2.envs.mpm import (
+        base_env,
+        excavate_env,
+        fill_env,
+        hang_env,
+        pinch_env,
+        pour_env,
+        write_env,
+    )
+    from warp_maniskill.mpm.mpm_model import MPMModelBuilder
+    from warp_maniskill.mpm.mpm_simulator import Simulator
+
+    class CpuSimulator(Simulator):
+        def __init__(self, device="cpu"):
+            super().__init__(device="cpu")
+
+    class CpuModelBuilder(MPMModelBuilder):
+        def finalize(self, device="cpu"):
+            return super().finalize("cpu")
+
+    warp_on_cpu = _WarpOnDevice(warp, "cpu")
+    for module in (base_env, excavate_env, fill_env, hang_env, pinch_env, pour_env, write_env):
+        if hasattr(module, "wp"):
+            module.wp = warp_on_cpu
+        if hasattr(module, "MPMSimulator"):
+            module.MPMSimulator = CpuSimulator
+        if hasattr(module, "MPMModelBuilder"):
+            module.MPMModelBuilder = CpuModelBuilder
+    base_env.dll = str(warp_core_library())
+    pinch_env.compute_chamfer_distance = _chamfer_distance_kdtree
+
+    env_class = base_env.MPMBaseEnv
+    env_class._setup_render_particles = _setup_render_particles_cpu
+    env_class._initialize_render_particles = _initialize_render_particles_cpu
+    env_class.update_render = _update_render_cpu
+    env_class.copy_array_to_numpy = _copy_array_to_numpy_cpu
+
+
+def _setup_render_particles_cpu(self):
+    """Create the particle render body; on the CPU its buffers are filled through SAPIEN attributes."""
+    capacity = self.mpm_model.max_n_particles
+    self.pcd = self._scene.add_particle_entity(np.zeros((capacity, 3), dtype=np.float32))
+    self._render_colors = np.zeros((capacity, 4), dtype=np.float32)
+    self._render_colors[:, :3] = self.mpm_model.mpm_particle_colors
+    self._render_positions = np.zeros((capacity, 3), dtype=np.float32)
+    self.pcd.visual_body.set_attribute("color", self._render_colors)
+    self.pcd.visual_body.set_attribute("scale", np.full(capacity, 0.005, dtype=np.float32))
+    self.vertices_ptr = None
+    self.vertices_shape = None
+
+
+def _initialize_render_particles_cpu(self):
+    n = self.mpm_model.struct.n_particles
+    capacity = self.mpm_model.max_n_particles
+    self.pcd.visual_body.set_rendered_point_count(n)
+    scales = np.zeros(capacity, dtype=np.float32)
+    scales[:n] = self.mpm_model.struct.particle_radius
+    self._render_colors[:] = 0.0
+    self._render_colors[:n, :3] = self.mpm_model.mpm_particle_colors
+    self.pcd.visual_body.set_attribute("scale", scales)
+    self.pcd.visual_body.set_attribute("color", self._render_colors)
+
+
+def _update_render_cpu(self):
+    n = self.mpm_model.struct.n_particles
+    self._render_positions[:n] = self.mpm_states[0].struct.particle_q.numpy()[:n]
+    self.pcd.visual_body.set_attribute("position", self._render_positions)
+    from mani_skill2.envs.sapien_env import BaseEnv
+
+    BaseEnv.update_render(self)
+
+
+def _copy_array_to_numpy_cpu(self, array, length):
+    return np.array(array.numpy()[:length], copy=True)
+
+
+def _redirect_sdf_cache() -> None:
+    """ManiSkill2 writes its SDF cache next to its own sources; keep it in our cache instead."""
+    from mani_skill2.envs.mpm.base_env import MPMBaseEnv
+
+    if isinstance(MPMBaseEnv.__dict__.get("sdf_cache"), property):
+        return
+    sdf_dir = cache_root() / "sdf"
+
+    def cache_path(env) -> str:
+        sdf_dir.mkdir(parents=True, exist_ok=True)
+        return str(sdf_dir / f"{type(env).__name__}.sdf")
+
+    MPMBaseEnv.sdf_cache = property(cache_path, lambda env, _ignored: None)
+
+
+def _activate_cpu() -> None:
+    _configure_vulkan()
+    warp = _import_bundled_warp()
+    _patch_warp(warp)
+    _patch_mpm_envs(warp)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m common.envs.cpu_path",
+        description="Build the ManiSkill2 CPU path (Vulkan shim layer, CPU Warp) into the project cache.",
+    )
+    parser.add_argument("command", choices=["prepare", "where"], help="prepare: build; where: print paths")
+    parser.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
+    args = parser.parse_args(argv)
+    if args.command == "where":
+        print(f"cache: {cache_root()}\nvulkan layer: {vulkan_layer_dir()}\nwarp cpu: {warp_cpu_dir()}")
+        return 0
+    try:
+        prepare(force=args.force)
+    except CpuPathError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"CPU path ready in {cache_root()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,410 @@
+"""The two-stage controller on scripted success curves: when it switches, when it stops, what it keeps."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from common.config import ConfigError, from_dict, load_config
+from learner.controller import Controller, ControllerConfig, Decision, EvalResult, read_log, scaled
+
+STEPS_PER_EVAL = 500
+
+
+class Driver:
+    """Feeds a controller success counts as consecutive versions, in the stage the controller is in."""
+
+    def __init__(self, controller: Controller, episodes: int = 100) -> None:
+        self.controller = controller
+        self.episodes = episodes
+        self.version = 0
+
+    def feed(self, *successes: int) -> list[Decision]:
+        decisions = []
+        for count in successes:
+            self.version += 1
+            result = EvalResult(
+                version=self.version,
+                step=self.version * STEPS_PER_EVAL,
+                stage=self.controller.stage,
+                successes=count,
+                episodes=self.episodes,
+            )
+            decisions.append(self.controller.observe(result))
+        return decisions
+
+
+def make_driver(episodes: int = 100, log_path=None, **overrides) -> Driver:
+    config = ControllerConfig(**overrides)
+    return Driver(Controller(config, batch_size=256, updates_per_round=500, log_path=log_path), episodes)
+
+
+def actions(decisions: list[Decision]) -> list[str]:
+    return [decision.action for decision in decisions]
+
+
+def test_rising_curve_never_switches():
+    driver = make_driver()
+    decisions = driver.feed(10, 20, 30, 40, 50, 60, 70, 80, 90)
+    assert set(actions(decisions)) == {"continue"}
+    assert driver.controller.peak.version == 9
+    assert driver.controller.best.version == 9
+
+
+def test_slow_rise_accumulates_against_a_fixed_peak():
+    """+0.03 per evaluation is below the noise band each time, but the peak only moves on a new peak,
+    so the rise adds up and keeps resetting the patience count."""
+    driver = make_driver(patience=3)
+    decisions = driver.feed(*range(30, 31 + 3 * 15, 3))
+    assert set(actions(decisions)) == {"continue"}
+    assert driver.controller.peak.successes > 60
+
+
+def test_plateau_switches_after_patience():
+    driver = make_driver(patience=5)
+    decisions = driver.feed(20, 40, 60, 60, 60, 60, 60)
+    assert set(actions(decisions)) == {"continue"}
+    switch = driver.feed(60)[0]
+    assert switch.action == "switch_to_stage_two"
+    assert "plateau" in switch.reason
+    assert "no new peak for 5 evaluations" in switch.reason
+    assert switch.reload_version == 3
+    assert switch.reload_step == 3 * STEPS_PER_EVAL
+
+
+def test_noisy_plateau_is_neither_a_new_peak_nor_a_drop():
+    driver = make_driver(episodes=100, margin=0.02, patience=5, drop_k=2, min_evals=1)
+    decisions = driver.feed(60, 62, 58, 61, 59)
+    assert set(actions(decisions)) == {"continue"}
+    assert driver.controller.peak.version == 1
+    assert all(record["state"]["consecutive_drops"] == 0 for record in driver.controller.history)
+
+
+def test_noisy_plateau_at_fifty_episodes_does_not_drop():
+    driver = make_driver(episodes=50, patience=5, drop_k=2, min_evals=1)
+    decisions = driver.feed(30, 31, 29, 30, 29)
+    assert set(actions(decisions)) == {"continue"}
+    assert driver.controller.history[-1]["state"]["consecutive_drops"] == 0
+
+
+def test_improvement_above_margin_but_within_noise_is_no_new_peak():
+    driver = make_driver(episodes=50, margin=0.02)
+    driver.feed(30, 33)
+    assert driver.controller.peak.version == 1
+    assert driver.controller.best.version == 2
+    assert driver.controller.history[-1]["numbers"]["new_peak_above"] > 0.66
+
+
+def test_margin_applies_when_it_exceeds_the_noise():
+    driver = make_driver(episodes=1000, margin=0.1)
+    driver.feed(500, 550)
+    assert driver.controller.peak.version == 1
+    driver.feed(610)
+    assert driver.controller.peak.version == 3
+
+
+def test_long_noisy_plateau_ends_as_plateau_not_drop():
+    driver = make_driver(episodes=100, patience=5, drop_k=2, min_evals=1)
+    decisions = driver.feed(60, 62, 58, 61, 59, 60)
+    assert actions(decisions)[-1] == "switch_to_stage_two"
+    assert decisions[-1].reason.startswith("switch to stage two, plateau")
+    assert decisions[-1].reload_version == 2
+
+
+def test_drop_past_peak_switches_after_drop_k_and_reloads_the_peak():
+    driver = make_driver(drop_k=3, patience=10)
+    decisions = driver.feed(20, 40, 60, 45, 45)
+    assert set(actions(decisions)) == {"continue"}
+    assert "for 2 of 3 evaluations" in decisions[-1].reason
+    switch = driver.feed(45)[0]
+    assert switch.action == "switch_to_stage_two"
+    assert "drop past the peak" in switch.reason
+    assert "3 evaluations in a row" in switch.reason
+    assert (switch.reload_version, switch.reload_step) == (3, 3 * STEPS_PER_EVAL)
+
+
+def test_late_recovery_before_drop_k_does_not_switch():
+    driver = make_driver(drop_k=3, patience=10)
+    decisions = driver.feed(20, 40, 60, 45, 45, 61, 45, 45, 62)
+    assert set(actions(decisions)) == {"continue"}
+    assert driver.controller.history[-1]["state"]["consecutive_drops"] == 0
+
+
+def test_no_decision_before_min_evals():
+    driver = make_driver(patience=1, drop_k=1, min_evals=6)
+    decisions = driver.feed(50, 50, 50, 50, 50)
+    assert set(actions(decisions)) == {"continue"}
+    assert "decisions wait for 6 evaluations" in decisions[-1].reason
+    assert driver.feed(50)[0].action == "switch_to_stage_two"
+
+
+def test_forced_switch_ignores_a_rising_curve_and_min_evals():
+    driver = make_driver(force_switch_at_eval=2, min_evals=5)
+    decisions = driver.feed(10, 30)
+    assert actions(decisions) == ["continue", "switch_to_stage_two"]
+    assert "force_switch_at_eval=2" in decisions[-1].reason
+    assert decisions[-1].reload_version == 2
+
+
+def test_stage_one_step_budget_switches():
+    driver = make_driver(stage_one_max_steps=3 * STEPS_PER_EVAL)
+    decisions = driver.feed(10, 20, 30)
+    assert actions(decisions) == ["continue", "continue", "switch_to_stage_two"]
+    assert "stage-one step budget" in decisions[-1].reason
+
+
+def test_switch_scales_batch_and_updates_and_passes_reset_optimizer():
+    driver = make_driver(force_switch_at_eval=1, reset_optimizer=True)
+    switch = driver.feed(40)[0]
+    assert (switch.batch_size, switch.updates_per_round, switch.reset_optimizer) == (205, 450, True)
+    assert "256 -> 205" in switch.reason and "500 -> 450" in switch.reason
+    assert "fresh optimizer state" in switch.reason
+    assert driver.controller.stage == 2
+    assert (driver.controller.batch_size, driver.controller.updates_per_round) == (205, 450)
+
+
+def test_kept_optimizer_state_is_passed_through():
+    switch = make_driver(force_switch_at_eval=1, reset_optimizer=False).feed(40)[0]
+    assert switch.reset_optimizer is False
+    assert "optimizer state kept" in switch.reason
+
+
+def test_scaled_rounds_to_nearest_and_never_reaches_zero():
+    assert scaled(256, 0.8) == 205
+    assert scaled(500, 0.9) == 450
+    assert scaled(5, 0.9) == 5
+    assert scaled(1, 0.1) == 1
+
+
+def test_stage_two_stops_at_its_step_budget():
+    driver = make_driver(force_switch_at_eval=1, stage_two_max_steps=2 * STEPS_PER_EVAL)
+    driver.feed(40)
+    decisions = driver.feed(80, 90)
+    assert actions(decisions) == ["continue", "stop"]
+    assert "stage-two step budget" in decisions[-1].reason
+    assert driver.controller.stopped
+
+
+def test_stage_two_peak_starts_at_the_reloaded_best():
+    driver = make_driver(force_switch_at_eval=3, min_evals=1, patience=3)
+    driver.feed(20, 60, 40)
+    assert driver.controller.peak.version == 2
+    decisions = driver.feed(60, 62, 58)
+    assert actions(decisions) == ["continue", "continue", "stop"]
+    assert "plateau" in decisions[-1].reason
+    assert "peak 0.60 (60/100) at version 2 of stage 1" in decisions[-1].reason
+
+
+def test_best_over_both_stages_when_stage_two_wins():
+    driver = make_driver(force_switch_at_eval=3, patience=3)
+    driver.feed(20, 60, 40)
+    decisions = driver.feed(70, 80, 80, 80, 80)
+    assert actions(decisions)[-1] == "stop"
+    best = driver.controller.best
+    assert (best.version, best.stage, best.successes) == (5, 2, 80)
+    assert "final artifact: version 5 (step 2500, stage 2, 0.80)" in decisions[-1].reason
+
+
+def test_best_over_both_stages_when_stage_two_does_not_help():
+    driver = make_driver(force_switch_at_eval=3, drop_k=2, min_evals=2)
+    driver.feed(20, 60, 40)
+    decisions = driver.feed(40, 35)
+    assert actions(decisions) == ["continue", "stop"]
+    assert "drop past the peak" in decisions[-1].reason
+    best = driver.controller.best
+    assert (best.version, best.stage) == (2, 1)
+    assert "final artifact: version 2 " in decisions[-1].reason
+
+
+def test_single_stage_run_stops_instead_of_switching():
+    driver = make_driver(two_stage=False, patience=2, min_evals=1)
+    decisions = driver.feed(50, 50, 50)
+    assert actions(decisions) == ["continue", "continue", "stop"]
+    assert driver.controller.stage == 1
+
+
+def test_late_stage_one_result_counts_only_for_the_best():
+    driver = make_driver(force_switch_at_eval=2)
+    driver.feed(20, 40)
+    state_before = driver.controller.history[-1]["state"]
+    late = driver.controller.observe(EvalResult(version=3, step=1500, stage=1, successes=70, episodes=100))
+    assert late.action == "continue"
+    assert "late stage-one result" in late.reason and "new best" in late.reason
+    assert driver.controller.best.version == 3
+    state_after = driver.controller.history[-1]["state"]
+    assert state_after["peak"] == state_before["peak"]
+    assert state_after["evals_in_stage"] == state_before["evals_in_stage"] == 0
+
+
+def test_results_after_stop_keep_stopping_and_still_track_the_best():
+    driver = make_driver(force_switch_at_eval=1, stage_two_max_steps=1)
+    driver.feed(20, 30)
+    assert driver.controller.stopped
+    assert driver.feed(90)[0].action == "stop"
+    assert driver.controller.best.successes == 90
+
+
+@pytest.mark.parametrize(
+    "result, message",
+    [
+        (EvalResult(version=2, step=1000, stage=1, successes=1, episodes=10), "increasing order"),
+        (EvalResult(version=3, step=100, stage=1, successes=1, episodes=10), "is before step"),
+        (EvalResult(version=3, step=1500, stage=2, successes=1, episodes=10), "controller is in stage 1"),
+    ],
+)
+def test_out_of_contract_results_are_refused(result, message):
+    driver = make_driver()
+    driver.feed(10, 20)
+    with pytest.raises(ValueError, match=message):
+        driver.controller.observe(result)
+
+
+def test_stage_two_step_rewound_to_the_checkpoint_is_refused():
+    driver = make_driver(force_switch_at_eval=3)
+    driver.feed(10, 20, 30)
+    with pytest.raises(ValueError, match="not rewind"):
+        driver.controller.observe(EvalResult(version=4, step=1000, stage=2, successes=3, episodes=10))
+
+
+@pytest.mark.parametrize(
+    "bad", [{"successes": 11}, {"successes": -1}, {"episodes": 0, "successes": 0}, {"stage": 3}]
+)
+def test_eval_result_validates(bad):
+    fields = {"version": 1, "step": 0, "stage": 1, "successes": 5, "episodes": 10} | bad
+    with pytest.raises(ValueError):
+        EvalResult(**fields)
+
+
+# Peak at version 3, plateau switch at version 7 (reloading version 5), new stage-two peaks, then a stop.
+CURVE = (20, 40, 60, 60, 61, 59, 60, 60, 70, 72, 71, 69, 70, 70, 70, 70)
+CURVE_CONFIG = {"patience": 4, "stage_two_max_steps": 20 * STEPS_PER_EVAL}
+CURVE_SWITCH_INDEX = 6
+
+
+def untimed(state: dict) -> dict:
+    """A state dict without the wall-clock stamps, which differ between two runs of the same curve."""
+    history = [{key: value for key, value in record.items() if key != "time"} for record in state["history"]]
+    return state | {"history": history}
+
+
+def test_scripted_curve_switches_and_stops_where_the_round_trip_tests_expect():
+    decisions = make_driver(**CURVE_CONFIG).feed(*CURVE)
+    assert actions(decisions).index("switch_to_stage_two") == CURVE_SWITCH_INDEX
+    assert decisions[CURVE_SWITCH_INDEX].reload_version == 5
+    assert actions(decisions).index("stop") == 12
+
+
+@pytest.mark.parametrize("cut", [CURVE_SWITCH_INDEX - 1, CURVE_SWITCH_INDEX + 1, CURVE_SWITCH_INDEX + 3])
+def test_state_round_trip_continues_with_the_same_decisions(cut):
+    uninterrupted = make_driver(**CURVE_CONFIG)
+    expected = uninterrupted.feed(*CURVE)
+
+    first = make_driver(**CURVE_CONFIG)
+    before = first.feed(*CURVE[:cut])
+    state = json.loads(json.dumps(first.controller.state_dict()))
+    restored = Controller(ControllerConfig(**CURVE_CONFIG), batch_size=256, updates_per_round=500)
+    restored.load_state_dict(state)
+    second = Driver(restored)
+    second.version = first.version
+    after = second.feed(*CURVE[cut:])
+
+    assert before + after == expected
+    assert untimed(restored.state_dict()) == untimed(uninterrupted.controller.state_dict())
+
+
+def test_state_with_an_unknown_format_is_refused():
+    controller = make_driver().controller
+    state = controller.state_dict() | {"format": 99}
+    with pytest.raises(ValueError, match="format"):
+        controller.load_state_dict(state)
+
+
+def test_decision_log_records_every_decision_with_reasons_and_numbers(tmp_path, monkeypatch):
+    synced = []
+    monkeypatch.setattr("learner.controller.os.fsync", synced.append)
+    log_path = tmp_path / "controller.jsonl"
+    driver = make_driver(log_path=log_path, **CURVE_CONFIG)
+    decisions = driver.feed(*CURVE)
+    assert len(synced) == len(CURVE)
+
+    records = [json.loads(line) for line in log_path.read_text().splitlines()]
+    assert len(records) == len(CURVE)
+    assert [record["decision"]["action"] for record in records] == actions(decisions)
+    assert [record["decision"]["reason"] for record in records] == [d.reason for d in decisions]
+    assert records[3]["result"] == {"version": 4, "step": 2000, "stage": 1, "successes": 60, "episodes": 100}
+    assert records[3]["numbers"]["success_rate"] == pytest.approx(0.6)
+    assert {"new_peak_above", "drop_below", "drop_band", "evals_since_peak"} <= set(records[3]["numbers"])
+    switch = next(record for record in records if record["decision"]["action"] == "switch_to_stage_two")
+    assert switch["decision"]["batch_size"] == 205
+    assert switch["state"]["stage"] == 2
+    assert read_log(log_path) == driver.controller.history
+
+
+def test_resume_from_the_log_continues_the_same_history(tmp_path):
+    expected = make_driver(**CURVE_CONFIG).feed(*CURVE)
+    log_path = tmp_path / "controller.jsonl"
+    cut = CURVE_SWITCH_INDEX + 3
+
+    first = make_driver(log_path=log_path, **CURVE_CONFIG)
+    before = first.feed(*CURVE[:cut])
+    with open(log_path, "a") as log:
+        log.write('{"time": 1.0, "result": {"vers')
+
+    resumed = Controller.resume(ControllerConfig(**CURVE_CONFIG), 256, 500, log_path)
+    assert resumed.stage == first.controller.stage == 2
+    assert resumed.batch_size == 205
+    second = Driver(resumed)
+    second.version = cut
+    after = second.feed(*CURVE[cut:])
+
+    assert before + after == expected
+    records = read_log(log_path)
+    assert len(records) == len(CURVE)
+    assert [record["decision"]["action"] for record in records] == actions(expected)
+    assert log_path.read_text().endswith("\n")
+
+
+def test_resume_without_a_log_starts_fresh(tmp_path):
+    controller = Controller.resume(ControllerConfig(), 256, 500, tmp_path / "controller.jsonl")
+    assert controller.stage == 1 and controller.history == []
+    controller.observe(EvalResult(version=1, step=500, stage=1, successes=3, episodes=10))
+    assert len(read_log(tmp_path / "controller.jsonl")) == 1
+
+
+def test_fresh_controller_refuses_a_log_with_history(tmp_path):
+    log_path = tmp_path / "controller.jsonl"
+    make_driver(log_path=log_path).feed(10)
+    with pytest.raises(ValueError, match="resume"):
+        Controller(ControllerConfig(), 256, 500, log_path=log_path)
+
+
+def test_corrupt_line_inside_the_log_is_an_error(tmp_path):
+    log_path = tmp_path / "controller.jsonl"
+    make_driver(log_path=log_path).feed(10, 20)
+    lines = log_path.read_text().splitlines()
+    log_path.write_text("\n".join([lines[0], "not json", lines[1]]) + "\n")
+    with pytest.raises(ValueError, match="line 2"):
+        read_log(log_path)
+
+
+def test_config_loads_through_the_project_loader():
+    config = load_config(ControllerConfig, overrides=["force_switch_at_eval=2", "reset_optimizer=true"])
+    assert config.force_switch_at_eval == 2 and config.reset_optimizer is True
+    assert config.batch_scale == 0.8 and config.updates_scale == 0.9
+
+
+@pytest.mark.parametrize(
+    "data, key",
+    [
+        ({"patience": 0}, "patience"),
+        ({"drop_k": 0}, "drop_k"),
+        ({"margin": 1.5}, "margin"),
+        ({"batch_scale": 0.0}, "batch_scale"),
+        ({"stage_two_max_steps": 0}, "stage_two_max_steps"),
+        ({"noise_z": -1.0}, "noise_z"),
+    ],
+)
+def test_bad_config_values_name_the_key(data, key):
+    with pytest.raises(ConfigError, match=key):
+        from_dict(ControllerConfig, data, prefix="controller")

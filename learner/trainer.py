@@ -1,0 +1,234 @@
+"""Behaviour cloning of the action mean (ManiSkill2-Learn's BC, as the GP2E paper trains it).
+
+MSE between the policy's mean and the demo action, Adam with a constant learning rate of 3e-4, batch
+256, no gradient clipping. Training runs in rounds of ``updates_per_round`` gradient steps (the paper's
+"500"); after every round the loss on the held-out validation episodes is computed. ``set_stage``
+switches to the paper's second stage (smaller batch, fewer updates per round).
+
+Reproducibility: the seed fixes the initial weights and the source fixes every batch as a function of
+the step, so the same seed and data give the same weights on CPU, and a run resumed from a checkpoint
+ends with the same weights as one that never stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from common.config import from_dict, to_dict
+from common.data.source import BatchSource
+from common.policy import PolicyConfig, build_policy
+from learner.checkpoint import (
+    CHECKPOINT_FORMAT,
+    capture_rng_states,
+    load_checkpoint,
+    restore_rng_states,
+    save_checkpoint,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainerConfig:
+    """The ``[trainer]`` table of a method preset."""
+
+    lr: float = 3e-4
+    batch_size: int = 256
+    updates_per_round: int = 500
+    validation_batch_size: int = 256
+    # bfloat16 autocast (no loss scaling needed); meant for GPUs, off by default.
+    amp: bool = False
+    # torch.compile the training forward; meant for GPUs, off by default.
+    compile: bool = False
+    # torch.use_deterministic_algorithms (warn-only, so a GPU op without a deterministic kernel still runs).
+    deterministic: bool = True
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        for name in ("batch_size", "updates_per_round", "validation_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass
+class RoundStats:
+    step: int
+    stage: int
+    batch_size: int
+    updates: int
+    train_loss: float
+    validation_loss: float | None
+    samples_per_second: float
+    seconds: float
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class Trainer:
+    def __init__(
+        self,
+        config: TrainerConfig,
+        policy_config: PolicyConfig,
+        source: BatchSource,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ) -> None:
+        self.config = config
+        self.policy_config = policy_config
+        self.source = source
+        self.device = torch.device(device)
+        self.seed = seed
+        if config.deterministic:
+            if self.device.type == "cuda":
+                os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        seed_everything(seed)
+        self.policy = build_policy(policy_config, source.state_dim, source.action_low, source.action_high)
+        self.policy.to(self.device)
+        self.train_forward = torch.compile(self.policy) if config.compile else self.policy
+        self.optimizer = self._new_optimizer()
+        self.step = 0
+        self.stage = 1
+        self.batch_size = config.batch_size
+        self.updates_per_round = config.updates_per_round
+
+    def _new_optimizer(self) -> torch.optim.Adam:
+        return torch.optim.Adam(self.policy.parameters(), lr=self.config.lr)
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if not self.config.amp:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+    def _to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {
+            key: torch.from_numpy(value).to(self.device, non_blocking=True) for key, value in batch.items()
+        }
+
+    def update(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """One gradient step of BC on ``batch``; returns the detached loss (no device sync)."""
+        with self._autocast():
+            mean = self.train_forward(batch)
+        loss = F.mse_loss(mean.float(), batch["action"])
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return loss.detach()
+
+    def train_round(self) -> RoundStats:
+        self.policy.train()
+        loss_sum = torch.zeros((), device=self.device)
+        start = time.perf_counter()
+        for _ in range(self.updates_per_round):
+            batch = self._to_device(self.source.train_batch(self.batch_size, self.step))
+            loss_sum += self.update(batch)
+            self.step += 1
+        train_loss = loss_sum.item() / self.updates_per_round  # .item() waits for the device to finish
+        seconds = time.perf_counter() - start
+        stats = RoundStats(
+            step=self.step,
+            stage=self.stage,
+            batch_size=self.batch_size,
+            updates=self.updates_per_round,
+            train_loss=train_loss,
+            validation_loss=self.validation_loss(),
+            samples_per_second=self.updates_per_round * self.batch_size / seconds,
+            seconds=seconds,
+        )
+        logger.info("round %s", stats)
+        return stats
+
+    @torch.no_grad()
+    def validation_loss(self) -> float | None:
+        """Mean squared error over every held-out sample; None without a validation split."""
+        self.policy.eval()
+        squared_error, count = 0.0, 0
+        for numpy_batch in self.source.validation_batches(self.config.validation_batch_size):
+            batch = self._to_device(numpy_batch)
+            with self._autocast():
+                mean = self.policy(batch)
+            squared_error += F.mse_loss(mean.float(), batch["action"], reduction="sum").item()
+            count += batch["action"].numel()
+        return squared_error / count if count else None
+
+    def set_stage(self, stage: int, batch_size: int, updates_per_round: int, reset_optimizer: bool) -> None:
+        """Switch training stage (the paper's stage two: batch x 0.8, updates per round x 0.9)."""
+        if batch_size < 1 or updates_per_round < 1:
+            raise ValueError(
+                f"batch_size and updates_per_round must be >= 1, got {batch_size}, {updates_per_round}"
+            )
+        self.stage = stage
+        self.batch_size = batch_size
+        self.updates_per_round = updates_per_round
+        if reset_optimizer:
+            self.optimizer = self._new_optimizer()
+
+    def checkpoint(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "stage": self.stage,
+            "batch_size": self.batch_size,
+            "updates_per_round": self.updates_per_round,
+            "seed": self.seed,
+            "trainer_config": to_dict(self.config),
+            "policy_config": to_dict(self.policy_config),
+            "state_dim": self.source.state_dim,
+            "action_low": [float(x) for x in self.source.action_low],
+            "action_high": [float(x) for x in self.source.action_high],
+            "rng": capture_rng_states(),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        return save_checkpoint(self.checkpoint(), path)
+
+    def load_weights(self, path: str | Path, optimizer: bool = True) -> None:
+        """Take model (and optimizer) state from a checkpoint, keeping this run's step, stage and RNG:
+        the stage switch reloads the best stage-one weights without rewinding the run."""
+        self._restore_weights(load_checkpoint(path, map_location=self.device), optimizer)
+
+    def _restore_weights(self, payload: dict[str, Any], optimizer: bool) -> None:
+        self.policy.load_state_dict(payload["model"])
+        if optimizer:
+            self.optimizer.load_state_dict(payload["optimizer"])
+
+    @classmethod
+    def load(cls, path: str | Path, source: BatchSource, device: str | torch.device = "cpu") -> Trainer:
+        """Resume a run exactly where ``save`` left it."""
+        payload = load_checkpoint(path, map_location=device)
+        if payload["state_dim"] != source.state_dim:
+            raise ValueError(
+                f"{path}: trained with state_dim {payload['state_dim']}, source has {source.state_dim}"
+            )
+        trainer = cls(
+            from_dict(TrainerConfig, payload["trainer_config"]),
+            from_dict(PolicyConfig, payload["policy_config"]),
+            source,
+            device,
+            payload["seed"],
+        )
+        trainer._restore_weights(payload, optimizer=True)
+        trainer.step = payload["step"]
+        trainer.stage = payload["stage"]
+        trainer.batch_size = payload["batch_size"]
+        trainer.updates_per_round = payload["updates_per_round"]
+        restore_rng_states(payload["rng"])
+        return trainer

@@ -1,0 +1,437 @@
+"""ShardBatchSource: training batches streamed from shards with bounded memory and exact resume.
+
+How batches are drawn (the trade-off). A batch must be a pure function of (seed, step) so that a resumed
+run replays exactly, so there is no history-dependent shuffle buffer. Instead a fixed schedule decides
+which shards are resident at each step:
+
+- each epoch, the shards are put in an order drawn from ``(seed, epoch)`` and packed, in that order,
+  into *windows* whose training transitions fit the memory budget;
+- an epoch lasts ``steps_per_epoch = ceil(training transitions / schedule_batch_size)`` steps, split
+  between its windows in proportion to their size (at least one step each);
+- within a window the rows are permuted with ``(seed, epoch, window)`` and step ``i`` of the window takes
+  rows ``i*B ... i*B+B-1`` of that permutation (wrapping), so at ``B = schedule_batch_size`` every
+  training transition is drawn once per epoch.
+
+Shuffling therefore mixes across all shards of a window, not across the whole dataset: a larger
+``max_resident_transitions`` mixes better; when everything fits, the window is the whole training set
+and nothing is ever reloaded. With ``prefetch`` a background thread loads (reads, verifies sha256,
+decompresses) the next window while the current one is served, and a second one assembles the next
+step's batch. Two windows must fit in the budget, so unless everything fits each window gets half of it,
+with or without prefetch (prefetch changes speed, never the batches). Time the learner spends blocked
+on loading or assembling is accumulated in ``wait_seconds``.
+
+The train/validation split is by episode: ``round(val_fraction * episodes)`` episodes (at least one
+when val_fraction > 0, never all) with the smallest hash of (split_seed, source, episode id) are held
+out, so the split does not move when the learner's seed changes.
+"""
+
+from __future__ import annotations
+
+import bisect
+import hashlib
+import math
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.data.shards import Dataset, ShardError, check_compatible, open_dataset
+
+_SHARD_ORDER_STREAM, _ROW_ORDER_STREAM = 0, 1
+_BATCH_KEYS = ("xyz", "rgb", "state", "action")
+_CACHED_EPOCHS = 4
+
+
+@dataclass(frozen=True)
+class LoaderConfig:
+    """Knobs of ShardBatchSource; the defaults suit one task's demos on a machine with a few GB free."""
+
+    val_fraction: float = 0.1
+    split_seed: int = 0
+    max_resident_transitions: int = 65536  # ~1 GB at 1200 points stored as float16
+    schedule_batch_size: int = 256
+    prefetch: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.max_resident_transitions <= 0:
+            raise ValueError(
+                f"max_resident_transitions must be positive, got {self.max_resident_transitions}"
+            )
+        if self.schedule_batch_size <= 0:
+            raise ValueError(f"schedule_batch_size must be positive, got {self.schedule_batch_size}")
+
+
+@dataclass(frozen=True)
+class _ShardRef:
+    dataset_index: int
+    shard_index: int
+    n_train: int
+    n_validation: int
+
+
+@dataclass(frozen=True)
+class _ResidentShard:
+    """The training rows of one shard, in stored dtypes (float16 clouds are cast per batch)."""
+
+    arrays: dict[str, np.ndarray]
+    episode_id: np.ndarray
+    dataset_index: int
+
+
+@dataclass(frozen=True)
+class _Window:
+    shard_ids: tuple[int, ...]
+    first_step: int  # relative to the epoch's start
+    n_steps: int
+
+
+@dataclass(frozen=True)
+class _ActiveWindow:
+    """Everything a batch of this window needs; immutable, so the batch thread may hold it safely."""
+
+    key: tuple[int, int]
+    shards: tuple[_ResidentShard, ...]
+    offsets: np.ndarray
+    row_order: np.ndarray
+    first_step: int  # absolute step
+    n_steps: int
+
+
+def split_episodes(
+    keys: Sequence[tuple[str, int]], val_fraction: float, split_seed: int
+) -> tuple[set[tuple[str, int]], set[tuple[str, int]]]:
+    """(train, validation) sets of (source, episode_id), stable under the learner's seed."""
+
+    def rank(key: tuple[str, int]) -> bytes:
+        return hashlib.blake2b(f"{split_seed}\0{key[0]}\0{key[1]}".encode(), digest_size=8).digest()
+
+    ordered = sorted(set(keys), key=lambda key: (rank(key), key))
+    n_val = round(val_fraction * len(ordered))
+    if val_fraction > 0:
+        n_val = min(max(n_val, 1), len(ordered) - 1)
+    return set(ordered[n_val:]), set(ordered[:n_val])
+
+
+class _Schedule:
+    """Which window is resident at each step; depends only on the shard sizes, seed and budget."""
+
+    def __init__(self, train_counts: Sequence[int], seed: int, window_cap: int, steps_per_epoch: int):
+        self.train_counts = train_counts
+        self.eligible = np.array([i for i, n in enumerate(train_counts) if n > 0])
+        self.seed = seed
+        self.window_cap = window_cap
+        self.steps_per_epoch = steps_per_epoch
+        self._epochs: dict[int, tuple[list[_Window], list[int]]] = {}
+
+    def windows(self, epoch: int) -> list[_Window]:
+        return self._epoch(epoch)[0]
+
+    def locate(self, step: int) -> tuple[int, int]:
+        """(epoch, window index) of a step."""
+        epoch, offset = divmod(step, self.steps_per_epoch)
+        starts = self._epoch(epoch)[1]
+        return epoch, bisect.bisect_right(starts, offset) - 1
+
+    def following(self, epoch: int, index: int) -> tuple[int, int]:
+        return (epoch, index + 1) if index + 1 < len(self.windows(epoch)) else (epoch + 1, 0)
+
+    def _epoch(self, epoch: int) -> tuple[list[_Window], list[int]]:
+        if epoch not in self._epochs:
+            if len(self._epochs) >= _CACHED_EPOCHS:
+                self._epochs.pop(next(iter(self._epochs)))
+            self._epochs[epoch] = self._pack(epoch)
+        return self._epochs[epoch]
+
+    def _pack(self, epoch: int) -> tuple[list[_Window], list[int]]:
+        order = np.random.default_rng([self.seed, _SHARD_ORDER_STREAM, epoch]).permutation(self.eligible)
+        groups: list[list[int]] = [[]]
+        filled = 0
+        for shard_id in order.tolist():
+            count = self.train_counts[shard_id]
+            if groups[-1] and filled + count > self.window_cap:
+                groups.append([])
+                filled = 0
+            groups[-1].append(shard_id)
+            filled += count
+        sizes = [sum(self.train_counts[i] for i in group) for group in groups]
+        total, spare = sum(sizes), self.steps_per_epoch - len(groups)
+        cumulative = np.concatenate([[0], np.cumsum(sizes)])
+        bounds = [k + (spare * int(cumulative[k])) // total for k in range(len(groups) + 1)]
+        windows = [
+            _Window(tuple(group), bounds[k], bounds[k + 1] - bounds[k]) for k, group in enumerate(groups)
+        ]
+        return windows, bounds[:-1]
+
+
+class ShardBatchSource:
+    """A BatchSource over one or more converted datasets (see the module docstring for the schedule)."""
+
+    def __init__(
+        self,
+        paths: str | Path | Sequence[str | Path],
+        seed: int = 0,
+        config: LoaderConfig | None = None,
+    ):
+        self.config = config or LoaderConfig()
+        self.seed = seed
+        path_list = [paths] if isinstance(paths, str | Path) else list(paths)
+        if not path_list:
+            raise ValueError("no dataset folders given")
+        self.datasets: list[Dataset] = [open_dataset(p) for p in path_list]
+        check_compatible(self.datasets)
+        meta = self.datasets[0].meta
+        self.state_dim = meta.state_dim
+        self.action_dim = meta.action_dim
+        self.action_low = np.asarray(meta.action_low, dtype=np.float32)
+        self.action_high = np.asarray(meta.action_high, dtype=np.float32)
+        self.points_per_obs = meta.points_per_obs
+
+        keys = [(d.meta.source, e) for d in self.datasets for e in d.episode_lengths]
+        train, validation = split_episodes(keys, self.config.val_fraction, self.config.split_seed)
+        self._validation_keys = validation
+        self.train_episodes = sorted(
+            (d.meta.source, e)
+            for d in self.datasets
+            for e in d.episode_lengths
+            if (d.meta.source, e) in train
+        )
+        self.validation_episodes = sorted(validation)
+        self._shards = [
+            _ShardRef(
+                dataset_index,
+                shard_index,
+                n_train=sum(n for e, n in shard.episodes if (dataset.meta.source, e) in train),
+                n_validation=sum(n for e, n in shard.episodes if (dataset.meta.source, e) in validation),
+            )
+            for dataset_index, dataset in enumerate(self.datasets)
+            for shard_index, shard in enumerate(dataset.shards)
+        ]
+        self.n_train_transitions = sum(s.n_train for s in self._shards)
+        self.n_validation_transitions = sum(s.n_validation for s in self._shards)
+        if self.n_train_transitions == 0:
+            raise ShardError(f"{path_list[0]}: no training transitions (dataset empty or all held out)")
+        self._schedule = self._build_schedule()
+        self.steps_per_epoch = self._schedule.steps_per_epoch
+
+        self.wait_seconds = 0.0
+        self.windows_loaded = 0
+        self.peak_resident_transitions = 0
+        self._resident: dict[int, _ResidentShard] = {}
+        self._reserved = 0
+        self._active: _ActiveWindow | None = None
+        self._next_key: tuple[int, int] | None = None
+        self._next_future: Future[dict[int, _ResidentShard]] | None = None
+        self._batch_key: tuple[int, int] | None = None
+        self._batch_future: Future[dict[str, np.ndarray]] | None = None
+        self._window_pool = ThreadPoolExecutor(1, "shard-prefetch") if self.config.prefetch else None
+        self._batch_pool = ThreadPoolExecutor(1, "batch-prefetch") if self.config.prefetch else None
+
+    def _build_schedule(self) -> _Schedule:
+        budget = self.config.max_resident_transitions
+        counts = [s.n_train for s in self._shards]
+        # Two windows share the budget (the one served, the one prefetched) whether or not prefetch is on,
+        # so that turning it off changes speed, never the batches.
+        cap = self.n_train_transitions if self.n_train_transitions <= budget else budget // 2
+        largest = max(range(len(counts)), key=counts.__getitem__)
+        if counts[largest] > cap:
+            ref = self._shards[largest]
+            dataset = self.datasets[ref.dataset_index]
+            shard_path = dataset.root / dataset.shards[ref.shard_index].file
+            raise ValueError(
+                f"max_resident_transitions={budget} is too small: {shard_path} holds {counts[largest]} "
+                f"training transitions and two windows must fit; raise it to at least {2 * counts[largest]} "
+                "or write smaller shards"
+            )
+        eligible = sum(1 for n in counts if n > 0)
+        steps = max(math.ceil(self.n_train_transitions / self.config.schedule_batch_size), eligible)
+        return _Schedule(counts, self.seed, cap, steps)
+
+    @property
+    def resident_transitions(self) -> int:
+        """Training transitions held in memory now, counting a window still being prefetched."""
+        return sum(self._shards[i].n_train for i in self._resident) + self._reserved
+
+    def train_batch(self, batch_size: int, step: int, include_ids: bool = False) -> dict[str, np.ndarray]:
+        """The batch of ``step``: a pure function of (seed, step, batch_size) whatever came before.
+
+        ``include_ids`` adds ``episode_id`` and ``dataset_index`` (B,) for inspection and tests.
+        """
+        if batch_size <= 0 or step < 0:
+            raise ValueError(f"batch_size must be positive and step non-negative, got {batch_size}, {step}")
+        started = time.perf_counter()
+        if self._batch_future is not None and self._batch_key == (batch_size, step):
+            batch = self._batch_future.result()
+        else:
+            window = self._window_for(step)
+            batch = _assemble(window, batch_size, step, include_ids=True)
+        self.wait_seconds += time.perf_counter() - started
+        self._batch_key, self._batch_future = None, None
+        self._prefetch_after(batch_size, step)
+        if not include_ids:
+            batch = {key: batch[key] for key in _BATCH_KEYS}
+        return batch
+
+    def validation_batches(
+        self, batch_size: int, include_ids: bool = False
+    ) -> Iterator[dict[str, np.ndarray]]:
+        """Every held-out transition once, in shard order, reading one shard at a time."""
+        carry: list[dict[str, np.ndarray]] = []
+        carried = 0
+        for ref in self._shards:
+            if ref.n_validation == 0:
+                continue
+            dataset = self.datasets[ref.dataset_index]
+            blocks = [
+                b
+                for b in dataset.read_shard(dataset.shards[ref.shard_index])
+                if (dataset.meta.source, b.episode_id) in self._validation_keys
+            ]
+            for block in blocks:
+                carry.append(
+                    {
+                        "xyz": block.xyz,
+                        "rgb": block.rgb,
+                        "state": block.state,
+                        "action": block.action,
+                        "episode_id": np.full(block.n_transitions, block.episode_id, dtype=np.int64),
+                        "dataset_index": np.full(block.n_transitions, ref.dataset_index, dtype=np.int64),
+                    }
+                )
+                carried += block.n_transitions
+                while carried >= batch_size:
+                    joined = {k: np.concatenate([c[k] for c in carry]) for k in carry[0]}
+                    yield _as_batch(joined, batch_size, include_ids)
+                    rest = {k: v[batch_size:] for k, v in joined.items()}
+                    carried -= batch_size
+                    carry = [rest] if carried else []
+        if carried:
+            joined = {k: np.concatenate([c[k] for c in carry]) for k in carry[0]}
+            yield _as_batch(joined, carried, include_ids)
+
+    def close(self) -> None:
+        """Stop the prefetch threads (waits for a load in progress)."""
+        for pool in (self._window_pool, self._batch_pool):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> ShardBatchSource:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _window_for(self, step: int) -> _ActiveWindow:
+        key = self._schedule.locate(step)
+        if self._active is not None and self._active.key == key:
+            return self._active
+        if self._next_future is not None and self._next_key == key:
+            loaded = self._next_future.result()
+            self._next_future, self._next_key = None, None
+            self._activate(key, loaded)
+        else:
+            if self._next_future is not None:
+                wait([self._next_future])  # a jump (resume, skipped steps): the stray load is discarded
+                self._next_future, self._next_key = None, None
+            window = self._schedule.windows(key[0])[key[1]]
+            self._resident = {i: self._resident[i] for i in window.shard_ids if i in self._resident}
+            self._active, self._reserved = None, 0
+            missing = [i for i in window.shard_ids if i not in self._resident]
+            self._reserve(missing)
+            self._activate(key, self._load(missing, set()))
+        self._start_window_prefetch()
+        assert self._active is not None
+        return self._active
+
+    def _activate(self, key: tuple[int, int], loaded: dict[int, _ResidentShard]) -> None:
+        window = self._schedule.windows(key[0])[key[1]]
+        self._reserved = 0
+        self._resident = {
+            i: self._resident[i] if i in self._resident else loaded[i] for i in window.shard_ids
+        }
+        shards = tuple(self._resident[i] for i in window.shard_ids)
+        sizes = [self._shards[i].n_train for i in window.shard_ids]
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        rows = np.random.default_rng([self.seed, _ROW_ORDER_STREAM, *key]).permutation(int(offsets[-1]))
+        first_step = key[0] * self._schedule.steps_per_epoch + window.first_step
+        self._active = _ActiveWindow(key, shards, offsets, rows, first_step, window.n_steps)
+
+    def _start_window_prefetch(self) -> None:
+        if self._window_pool is None or self._next_future is not None or self._active is None:
+            return
+        key = self._schedule.following(*self._active.key)
+        shard_ids = self._schedule.windows(key[0])[key[1]].shard_ids
+        have = set(self._resident)
+        self._reserve([i for i in shard_ids if i not in have])
+        self._next_key = key
+        self._next_future = self._window_pool.submit(self._load, shard_ids, have)
+
+    def _prefetch_after(self, batch_size: int, step: int) -> None:
+        window = self._active
+        if self._batch_pool is None or window is None:
+            return
+        if step + 1 < window.first_step + window.n_steps:
+            self._batch_key = (batch_size, step + 1)
+            self._batch_future = self._batch_pool.submit(_assemble, window, batch_size, step + 1, True)
+
+    def _reserve(self, shard_ids: Sequence[int]) -> None:
+        self._reserved += sum(self._shards[i].n_train for i in shard_ids)
+        self.peak_resident_transitions = max(self.peak_resident_transitions, self.resident_transitions)
+
+    def _load(self, shard_ids: Sequence[int], skip: set[int]) -> dict[int, _ResidentShard]:
+        """Read, verify and keep the training rows of shards (runs on the prefetch thread)."""
+        loaded = {i: self._read_train_rows(i) for i in shard_ids if i not in skip}
+        self.windows_loaded += 1
+        return loaded
+
+    def _read_train_rows(self, shard_id: int) -> _ResidentShard:
+        ref = self._shards[shard_id]
+        dataset = self.datasets[ref.dataset_index]
+        source = dataset.meta.source
+        blocks = [
+            b
+            for b in dataset.read_shard(dataset.shards[ref.shard_index])
+            if (source, b.episode_id) not in self._validation_keys
+        ]
+        arrays = {key: np.concatenate([getattr(b, key) for b in blocks]) for key in _BATCH_KEYS}
+        episode_id = np.concatenate([np.full(b.n_transitions, b.episode_id, dtype=np.int64) for b in blocks])
+        return _ResidentShard(arrays, episode_id, ref.dataset_index)
+
+
+def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bool) -> dict[str, np.ndarray]:
+    """Gather the rows of ``step`` from the window's shards into float32 arrays."""
+    n_rows = int(window.offsets[-1])
+    index_in_window = step - window.first_step
+    positions = (index_in_window * batch_size + np.arange(batch_size, dtype=np.int64)) % n_rows
+    rows = window.row_order[positions]
+    shard_of = np.searchsorted(window.offsets, rows, side="right") - 1
+    local = rows - window.offsets[shard_of]
+    first = window.shards[0].arrays
+    batch = {key: np.empty((batch_size, *first[key].shape[1:]), dtype=np.float32) for key in _BATCH_KEYS}
+    episode_id = np.empty(batch_size, dtype=np.int64)
+    dataset_index = np.empty(batch_size, dtype=np.int64)
+    for position, shard in enumerate(window.shards):
+        selected = np.flatnonzero(shard_of == position)
+        if selected.size == 0:
+            continue
+        picked = local[selected]
+        for key in _BATCH_KEYS:
+            batch[key][selected] = shard.arrays[key][picked]
+        episode_id[selected] = shard.episode_id[picked]
+        dataset_index[selected] = shard.dataset_index
+    if include_ids:
+        batch["episode_id"] = episode_id
+        batch["dataset_index"] = dataset_index
+    return batch
+
+
+def _as_batch(joined: dict[str, np.ndarray], size: int, include_ids: bool) -> dict[str, np.ndarray]:
+    batch = {key: joined[key][:size].astype(np.float32) for key in _BATCH_KEYS}
+    if include_ids:
+        batch["episode_id"] = joined["episode_id"][:size]
+        batch["dataset_index"] = joined["dataset_index"][:size]
+    return batch

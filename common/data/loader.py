@@ -219,7 +219,7 @@ class ShardBatchSource:
         self.steps_per_epoch = self._schedule.steps_per_epoch
 
         self.wait_seconds = 0.0
-        self.windows_loaded = 0
+        self.shards_loaded = 0
         self.peak_resident_transitions = 0
         self._resident: dict[int, _ResidentShard] = {}
         self._reserved = 0
@@ -385,7 +385,7 @@ class ShardBatchSource:
     def _load(self, shard_ids: Sequence[int], skip: set[int]) -> dict[int, _ResidentShard]:
         """Read, verify and keep the training rows of shards (runs on the prefetch thread)."""
         loaded = {i: self._read_train_rows(i) for i in shard_ids if i not in skip}
-        self.windows_loaded += 1
+        self.shards_loaded += len(loaded)
         return loaded
 
     def _read_train_rows(self, shard_id: int) -> _ResidentShard:

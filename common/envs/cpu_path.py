@@ -30,13 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from common.envs.errors import EnvError
+
 CPU_PATH_VERSION = "1"
 SHIM_LAYER_NAME = "VK_LAYER_GP2E_external_semaphore_shim"
 SHIM_SOURCE = Path(__file__).parent / "native" / "external_semaphore_shim.c"
 SETUP_COMMAND = "bash deploy/setup.sh"
 
 
-class CpuPathError(RuntimeError):
+class CpuPathError(EnvError):
     """The CPU path cannot run on this machine; the message says which setup step fixes it."""
 
 
@@ -243,7 +245,8 @@ def activate(sim_device: str) -> str:
     return device
 
 
-def _configure_vulkan() -> None:
+def configure_rendering() -> None:
+    """Point Vulkan at our shim layer and the shader cache (SAPIEN reads these when it starts)."""
     layer_dir = vulkan_layer_dir()
     if not (layer_dir / f"{SHIM_LAYER_NAME}.json").is_file():
         raise CpuPathError(f"the Vulkan shim layer is not built; run {SETUP_COMMAND}")
@@ -257,6 +260,34 @@ def _configure_vulkan() -> None:
     shader_cache.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("MESA_SHADER_CACHE_DIR", str(shader_cache))
     os.environ.setdefault("MESA_SHADER_CACHE_MAX_SIZE", "1G")
+
+
+_VULKAN_PROBE = """
+import sapien.core as sapien
+engine = sapien.Engine()
+renderer = sapien.SapienRenderer(offscreen_only=True)
+engine.set_renderer(renderer)
+scene = engine.create_scene()
+camera = scene.add_camera("probe", 8, 8, 1.0, 0.01, 10)
+scene.update_render()
+camera.take_picture()
+print("VULKAN_OK")
+"""
+_vulkan_checked = False
+
+
+def check_vulkan() -> None:
+    """Render one tiny image in a child process; SAPIEN crashes the process outright without Vulkan."""
+    global _vulkan_checked
+    if _vulkan_checked:
+        return
+    result = subprocess.run([sys.executable, "-W", "ignore", "-c", _VULKAN_PROBE], capture_output=True,
+                            text=True, timeout=300)
+    if "VULKAN_OK" not in result.stdout:
+        lines = [line for line in result.stderr.splitlines() if line.strip()]
+        detail = lines[-1].strip() if lines else f"renderer probe exited with code {result.returncode}"
+        raise EnvError(f"no usable Vulkan device for SAPIEN ({detail}); run {SETUP_COMMAND}")
+    _vulkan_checked = True
 
 
 def _import_bundled_warp() -> types.ModuleType:
@@ -457,33 +488,7 @@ def _redirect_sdf_cache() -> None:
 
 
 def _activate_cpu() -> None:
-    _configure_vulkan()
+    configure_rendering()
     warp = _import_bundled_warp()
     _patch_warp(warp)
     _patch_mpm_envs(warp)
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(
-        prog="python -m common.envs.cpu_path",
-        description="Build the ManiSkill2 CPU path (Vulkan shim layer, CPU Warp) into the project cache.",
-    )
-    parser.add_argument("command", choices=["prepare", "where"], help="prepare: build; where: print paths")
-    parser.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
-    args = parser.parse_args(argv)
-    if args.command == "where":
-        print(f"cache: {cache_root()}\nvulkan layer: {vulkan_layer_dir()}\nwarp cpu: {warp_cpu_dir()}")
-        return 0
-    try:
-        prepare(force=args.force)
-    except CpuPathError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(f"CPU path ready in {cache_root()}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,5 @@
+"""Errors a user can act on: each message says what to run or change."""
+
+
+class EnvError(RuntimeError):
+    """An environment cannot be created as asked (bad task id, missing assets, no usable device)."""

@@ -1,0 +1,127 @@
+"""The one place that creates ManiSkill2 environments for the service.
+
+``make_env`` validates the request (task id, device, level assets), prepares the simulator device
+(``cpu_path.activate``) and returns a :class:`ProcessedEnv` whose observations are already the
+``xyz`` / ``rgb`` / ``state`` arrays the policies consume.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from common.envs import cpu_path
+from common.envs.errors import EnvError
+from common.envs.observation import ObservationProcessor, ObsFrame
+
+SOFT_BODY_TASKS = ("Fill-v0", "Hang-v0", "Excavate-v0", "Pour-v0", "Pinch-v0", "Write-v0")
+CANARY_TASK = "PickCube-v0"
+TASKS = (*SOFT_BODY_TASKS, CANARY_TASK)
+LEVEL_ASSET_TASKS = {"Pinch-v0": "pinch", "Write-v0": "write"}
+SETUP_COMMAND = cpu_path.SETUP_COMMAND
+
+
+@dataclass
+class EnvConfig:
+    """Everything that decides what an env produces; stored with demos, shards and checkpoints."""
+
+    task: str = CANARY_TASK
+    control_mode: str = "pd_joint_delta_pos"
+    obs_mode: str = "pointcloud"
+    sim_device: str = "auto"
+    n_points: int = 1200
+    obs_frame: ObsFrame = "ee"
+    include_goal_image: bool = False
+    level_dir: str | None = None
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_task(self.task)
+        if self.sim_device not in ("cuda", "cpu", "auto"):
+            raise EnvError(f"sim_device must be 'cuda', 'cpu' or 'auto', got {self.sim_device!r}")
+
+
+def check_task(task: str) -> None:
+    if task not in TASKS:
+        raise EnvError(f"unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+
+
+def default_level_dir(task: str) -> Path:
+    from mani_skill2 import ASSET_DIR
+
+    return Path(ASSET_DIR) / LEVEL_ASSET_TASKS[task] / "levels"
+
+
+def resolve_level_dir(task: str, level_dir: str | Path | None) -> Path | None:
+    """Directory of Pinch/Write level files; a clear error with the download command if empty."""
+    if task not in LEVEL_ASSET_TASKS:
+        return None
+    directory = Path(level_dir) if level_dir is not None else default_level_dir(task)
+    if not any(directory.glob("*.h5")):
+        name = LEVEL_ASSET_TASKS[task]
+        raise EnvError(
+            f"{task} needs its level assets and {directory} has none; download them with "
+            f"`python -m mani_skill2.utils.download_asset {name}` (or pass level_dir=DIR)"
+        )
+    return directory.resolve()
+
+
+def make_raw_env(config: EnvConfig, **overrides: Any) -> gym.Env:
+    """The ManiSkill2 env itself, on the requested simulator device, raw observations."""
+    check_task(config.task)
+    kwargs = dict(obs_mode=config.obs_mode, control_mode=config.control_mode, **config.env_kwargs)
+    kwargs.update(overrides)
+    level_dir = resolve_level_dir(config.task, config.level_dir)
+    if level_dir is not None:
+        kwargs["level_dir"] = str(level_dir)
+    device = cpu_path.resolve_sim_device(config.sim_device)
+    if config.task in SOFT_BODY_TASKS:
+        cpu_path.activate(device)
+    elif device == "cpu":
+        cpu_path.configure_rendering()
+    cpu_path.check_vulkan()
+    import mani_skill2.envs  # noqa: F401  (registers the env ids)
+
+    return gym.make(config.task, **kwargs)
+
+
+class ProcessedEnv(gym.Wrapper):
+    """A ManiSkill2 env whose observations are processed point clouds, reproducible per seed.
+
+    The downsampling generator is re-seeded from the episode seed at every ``reset(seed=...)``, so
+    the same seed gives the same observations whatever ran before.
+    """
+
+    def __init__(self, env: gym.Env, config: EnvConfig):
+        super().__init__(env)
+        self.config = config
+        self.processor = ObservationProcessor(config.n_points, config.obs_frame, config.include_goal_image)
+        self._rng = np.random.default_rng(0)
+        self.last_raw_obs: dict | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        raw, info = self.env.reset(seed=seed, options=options)
+        return self._process(raw), info
+
+    def step(self, action):
+        raw, reward, terminated, truncated, info = self.env.step(action)
+        return self._process(raw), reward, terminated, truncated, info
+
+    def _process(self, raw: dict) -> dict[str, np.ndarray]:
+        self.last_raw_obs = raw
+        return self.processor(raw, self._rng)
+
+
+def make_env(config: EnvConfig | None = None, **fields: Any) -> ProcessedEnv:
+    """Create a processed env from an EnvConfig or its fields (``make_env(task="Fill-v0")``)."""
+    if config is None:
+        config = EnvConfig(**fields)
+    elif fields:
+        raise TypeError("pass either an EnvConfig or keyword fields, not both")
+    return ProcessedEnv(make_raw_env(config), config)

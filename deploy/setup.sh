@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# One-command setup on Debian 12 (bookworm), as root, with or without a GPU:
+#   system packages (software Vulkan from bookworm-backports, Vulkan headers, compilers, Prometheus),
+#   the virtualenv .venv with this package, and the ManiSkill2 CPU path in the project cache.
+# Safe to run again: finished steps are skipped.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+PYTHON="${PYTHON:-python3.11}"
+VENV="${VENV:-.venv}"
+BACKPORTS_LIST=/etc/apt/sources.list.d/gp2e-bookworm-backports.sources
+APT_PACKAGES=(libvulkan-dev vulkan-tools build-essential prometheus git)
+BACKPORTS_PACKAGES=(mesa-vulkan-drivers)
+
+log() { echo "[setup] $*"; }
+die() { echo "[setup] error: $*" >&2; exit 1; }
+
+[ "$(id -u)" -eq 0 ] || die "run as root (system packages are installed with apt-get)"
+command -v apt-get >/dev/null || die "this script needs Debian 12 (apt-get not found)"
+
+mesa_is_new_enough() {
+  local version
+  version=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || true)
+  [ -n "$version" ] && dpkg --compare-versions "$version" ge 25
+}
+
+packages_missing() {
+  local package
+  for package in "${APT_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed" || return 0
+  done
+  command -v "$PYTHON" >/dev/null || return 0
+  "$PYTHON" -c "import venv, ensurepip" 2>/dev/null || return 0
+  mesa_is_new_enough || return 0
+  return 1
+}
+
+if packages_missing; then
+  log "installing system packages"
+  apt-get update -q
+  extra=()
+  command -v "$PYTHON" >/dev/null || extra+=(python3 python3-dev)
+  "$PYTHON" -c "import venv, ensurepip" 2>/dev/null || extra+=(python3-venv)
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+    "${APT_PACKAGES[@]}" "${extra[@]}"
+  if [ ! -f "$BACKPORTS_LIST" ]; then
+    log "adding bookworm-backports (same mirror as the configured bookworm source)"
+    python3 deploy/apt_backports.py > "$BACKPORTS_LIST.partial"
+    mv "$BACKPORTS_LIST.partial" "$BACKPORTS_LIST"
+    apt-get update -q
+  fi
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+    -t bookworm-backports "${BACKPORTS_PACKAGES[@]}"
+  mesa_is_new_enough || die "mesa-vulkan-drivers from bookworm-backports (>= 25) did not install"
+else
+  log "system packages already installed"
+fi
+
+command -v "$PYTHON" >/dev/null || PYTHON=python3
+"$PYTHON" -c 'import sys; assert sys.version_info[:2] == (3, 11)' \
+  || die "Python 3.11 is required ($PYTHON is $("$PYTHON" --version 2>&1))"
+
+if [ ! -x "$VENV/bin/python" ]; then
+  log "creating virtualenv $VENV"
+  "$PYTHON" -m venv "$VENV"
+fi
+log "installing the package and its dependencies into $VENV"
+"$VENV/bin/python" -m pip install -q -e ".[dev]" 2>&1 | grep -v "^WARNING: Location" || true
+"$VENV/bin/python" -c "import mani_skill2, sapien, torch, ray" \
+  || die "the Python dependencies did not install; see the pip output above"
+
+log "building the ManiSkill2 CPU path (Vulkan shim layer, CPU Warp)"
+"$VENV/bin/python" -m common.envs.prepare
+
+if vulkaninfo --summary 2>/dev/null | grep -q "deviceName"; then
+  log "Vulkan devices: $(vulkaninfo --summary 2>/dev/null | grep deviceName | sed 's/.*= //' | paste -sd ', ')"
+else
+  die "no Vulkan device found (vulkaninfo --summary)"
+fi
+log "done. Test with: $VENV/bin/python -m pytest"

@@ -9,8 +9,8 @@ which shards are resident at each step:
 - an epoch lasts ``steps_per_epoch = ceil(training transitions / schedule_batch_size)`` steps, split
   between its windows in proportion to their size (at least one step each);
 - within a window the rows are permuted with ``(seed, epoch, window)`` and step ``i`` of the window takes
-  rows ``i*B ... i*B+B-1`` of that permutation (wrapping), so at ``B = schedule_batch_size`` every
-  training transition is drawn once per epoch.
+  rows ``i*B ... i*B+B-1`` of that permutation (wrapping), so at ``B = schedule_batch_size`` each
+  training transition is drawn about once per epoch (window step counts are rounded).
 
 Shuffling therefore mixes across all shards of a window, not across the whole dataset: a larger
 ``max_resident_transitions`` mixes better; when everything fits, the window is the whole training set
@@ -42,6 +42,7 @@ from common.data.shards import Dataset, ShardError, check_compatible, open_datas
 
 _SHARD_ORDER_STREAM, _ROW_ORDER_STREAM = 0, 1
 _BATCH_KEYS = ("xyz", "rgb", "state", "action")
+_ID_KEYS = ("episode_id", "step_index", "dataset_index")
 _CACHED_EPOCHS = 4
 
 
@@ -80,6 +81,7 @@ class _ResidentShard:
 
     arrays: dict[str, np.ndarray]
     episode_id: np.ndarray
+    step_index: np.ndarray
     dataset_index: int
 
 
@@ -259,7 +261,8 @@ class ShardBatchSource:
     def train_batch(self, batch_size: int, step: int, include_ids: bool = False) -> dict[str, np.ndarray]:
         """The batch of ``step``: a pure function of (seed, step, batch_size) whatever came before.
 
-        ``include_ids`` adds ``episode_id`` and ``dataset_index`` (B,) for inspection and tests.
+        ``include_ids`` adds ``episode_id``, ``step_index`` and ``dataset_index`` (B,) int64, to
+        inspect what a batch holds.
         """
         if batch_size <= 0 or step < 0:
             raise ValueError(f"batch_size must be positive and step non-negative, got {batch_size}, {step}")
@@ -299,6 +302,7 @@ class ShardBatchSource:
                         "state": block.state,
                         "action": block.action,
                         "episode_id": np.full(block.n_transitions, block.episode_id, dtype=np.int64),
+                        "step_index": block.step.astype(np.int64),
                         "dataset_index": np.full(block.n_transitions, ref.dataset_index, dtype=np.int64),
                     }
                 )
@@ -399,7 +403,8 @@ class ShardBatchSource:
         ]
         arrays = {key: np.concatenate([getattr(b, key) for b in blocks]) for key in _BATCH_KEYS}
         episode_id = np.concatenate([np.full(b.n_transitions, b.episode_id, dtype=np.int64) for b in blocks])
-        return _ResidentShard(arrays, episode_id, ref.dataset_index)
+        step_index = np.concatenate([b.step for b in blocks]).astype(np.int64)
+        return _ResidentShard(arrays, episode_id, step_index, ref.dataset_index)
 
 
 def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bool) -> dict[str, np.ndarray]:
@@ -413,6 +418,7 @@ def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bo
     first = window.shards[0].arrays
     batch = {key: np.empty((batch_size, *first[key].shape[1:]), dtype=np.float32) for key in _BATCH_KEYS}
     episode_id = np.empty(batch_size, dtype=np.int64)
+    step_index = np.empty(batch_size, dtype=np.int64)
     dataset_index = np.empty(batch_size, dtype=np.int64)
     for position, shard in enumerate(window.shards):
         selected = np.flatnonzero(shard_of == position)
@@ -422,16 +428,15 @@ def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bo
         for key in _BATCH_KEYS:
             batch[key][selected] = shard.arrays[key][picked]
         episode_id[selected] = shard.episode_id[picked]
+        step_index[selected] = shard.step_index[picked]
         dataset_index[selected] = shard.dataset_index
     if include_ids:
-        batch["episode_id"] = episode_id
-        batch["dataset_index"] = dataset_index
+        batch.update(episode_id=episode_id, step_index=step_index, dataset_index=dataset_index)
     return batch
 
 
 def _as_batch(joined: dict[str, np.ndarray], size: int, include_ids: bool) -> dict[str, np.ndarray]:
     batch = {key: joined[key][:size].astype(np.float32) for key in _BATCH_KEYS}
     if include_ids:
-        batch["episode_id"] = joined["episode_id"][:size]
-        batch["dataset_index"] = joined["dataset_index"][:size]
+        batch.update({key: joined[key][:size] for key in _ID_KEYS})
     return batch

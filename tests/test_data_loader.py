@@ -1,0 +1,180 @@
+"""ShardBatchSource: exact resume, bounded memory, coverage, episode split, refusal to mix datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.data.loader import LoaderConfig, ShardBatchSource, split_episodes
+from common.data.shards import DatasetMeta, DatasetWriter, ShardError
+
+POINTS, STATE_DIM, ACTION_DIM = 16, 5, 4
+EPISODE_LENGTHS = {episode_id: 8 + (episode_id * 5) % 9 for episode_id in range(20)}
+BATCH = 8
+
+
+def make_meta(**overrides) -> DatasetMeta:
+    fields = dict(
+        task="Fill-v0",
+        control_mode="pd_joint_delta_pos",
+        obs_frame="base",
+        n_points=POINTS,
+        state_dim=STATE_DIM,
+        action_dim=ACTION_DIM,
+        action_low=[-1.0] * ACTION_DIM,
+        action_high=[1.0] * ACTION_DIM,
+        source="trajectory.h5",
+    )
+    fields.update(overrides)
+    return DatasetMeta(**fields)
+
+
+def episode_columns(episode_id: int, n_steps: int):
+    """State encodes (episode, step) so a batch row can be traced back to its source transition."""
+    rng = np.random.default_rng(episode_id)
+    state = rng.normal(size=(n_steps, STATE_DIM)).astype(np.float32)
+    state[:, 0], state[:, 1] = episode_id, np.arange(n_steps)
+    obs = {
+        "xyz": rng.uniform(-1, 1, (n_steps, POINTS, 3)).astype(np.float32),
+        "rgb": (rng.integers(0, 256, (n_steps, POINTS, 3)) / 255).astype(np.float32),
+        "state": state,
+    }
+    return obs, rng.uniform(-1, 1, (n_steps, ACTION_DIM)).astype(np.float32), np.zeros(n_steps, bool)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("loader") / "ds"
+    with DatasetWriter(root, make_meta(), transitions_per_shard=30) as writer:
+        for episode_id, n_steps in EPISODE_LENGTHS.items():
+            writer.add_episode(episode_id, *episode_columns(episode_id, n_steps))
+    return root
+
+
+def make_source(root: Path, seed: int = 0, **config) -> ShardBatchSource:
+    settings = dict(max_resident_transitions=100, schedule_batch_size=BATCH, val_fraction=0.2)
+    settings.update(config)
+    return ShardBatchSource(root, seed=seed, config=LoaderConfig(**settings))
+
+
+def test_implements_batch_source_contract(dataset_dir: Path) -> None:
+    source_module = pytest.importorskip("common.data.source")
+    with make_source(dataset_dir) as source:
+        assert isinstance(source, source_module.BatchSource)
+        batch = source.train_batch(BATCH, 0)
+        assert set(batch) == {"xyz", "rgb", "state", "action"}
+        assert batch["xyz"].shape == (BATCH, POINTS, 3) and batch["state"].shape == (BATCH, STATE_DIM)
+        assert all(array.dtype == np.float32 for array in batch.values())
+        assert (source.state_dim, source.action_dim) == (STATE_DIM, ACTION_DIM)
+        np.testing.assert_array_equal(source.action_low, -np.ones(ACTION_DIM, np.float32))
+
+
+def test_batches_trace_back_to_source_transitions(dataset_dir: Path) -> None:
+    with make_source(dataset_dir) as source:
+        batch = source.train_batch(BATCH, 5, include_ids=True)
+    for row, (episode_id, step) in enumerate(zip(batch["episode_id"], batch["step_index"], strict=True)):
+        obs, actions, _ = episode_columns(int(episode_id), EPISODE_LENGTHS[int(episode_id)])
+        np.testing.assert_array_equal(batch["state"][row], obs["state"][step])
+        np.testing.assert_array_equal(batch["action"][row], actions[step])
+        assert np.abs(batch["xyz"][row] - obs["xyz"][step]).max() < 1e-3
+
+
+@pytest.mark.parametrize("prefetch", [True, False])
+def test_same_seed_and_step_give_same_batch_whatever_came_before(dataset_dir: Path, prefetch: bool) -> None:
+    steps = range(0, 3 * 40)
+    with make_source(dataset_dir, seed=3) as sequential:
+        reference = {step: sequential.train_batch(BATCH, step) for step in steps}
+    with make_source(dataset_dir, seed=3, prefetch=prefetch) as resumed:
+        for step in (77, 78, 3, 119, 40, 41, 0):  # a resume, jumps back and forth
+            for key, array in resumed.train_batch(BATCH, step).items():
+                np.testing.assert_array_equal(array, reference[step][key])
+    assert not np.array_equal(reference[10]["state"], reference[11]["state"])
+    with make_source(dataset_dir, seed=4) as other_seed:
+        assert not np.array_equal(other_seed.train_batch(BATCH, 10)["state"], reference[10]["state"])
+
+
+def test_resident_transitions_stay_within_budget(dataset_dir: Path) -> None:
+    budget = 90
+    with make_source(dataset_dir, max_resident_transitions=budget) as source:
+        assert source.n_train_transitions > budget
+        for step in range(2 * source.steps_per_epoch):
+            source.train_batch(BATCH, step)
+            assert source.resident_transitions <= budget
+        assert 0 < source.peak_resident_transitions <= budget
+        assert source.shards_loaded > len(source.datasets[0].shards)  # it streamed, not cached everything
+        assert source.wait_seconds >= 0.0
+
+
+def test_budget_smaller_than_two_shards_is_a_clear_error(dataset_dir: Path) -> None:
+    with pytest.raises(ValueError, match=r"max_resident_transitions=20 is too small: .*shard-\d+\.msgpack"):
+        make_source(dataset_dir, max_resident_transitions=20)
+
+
+def test_every_train_transition_reachable_and_no_validation_in_training(dataset_dir: Path) -> None:
+    with make_source(dataset_dir, seed=1) as source:
+        validation = {episode_id for _, episode_id in source.validation_episodes}
+        assert len(validation) == round(0.2 * len(EPISODE_LENGTHS))
+        drawn = set()
+        for step in range(source.steps_per_epoch, 3 * source.steps_per_epoch):
+            batch = source.train_batch(BATCH, step, include_ids=True)
+            drawn.update(zip(batch["episode_id"].tolist(), batch["step_index"].tolist(), strict=True))
+        expected = {(e, t) for e, n in EPISODE_LENGTHS.items() if e not in validation for t in range(n)}
+        assert drawn == expected
+
+
+def test_validation_batches_cover_held_out_episodes_once(dataset_dir: Path) -> None:
+    with make_source(dataset_dir) as source:
+        batches = list(source.validation_batches(7, include_ids=True))
+        again = list(source.validation_batches(7))
+    rows = [
+        pair for b in batches for pair in zip(b["episode_id"].tolist(), b["step_index"].tolist(), strict=True)
+    ]
+    validation = {episode_id for _, episode_id in source.validation_episodes}
+    assert sorted(rows) == sorted((e, t) for e in validation for t in range(EPISODE_LENGTHS[e]))
+    assert [len(b["action"]) for b in batches[:-1]] == [7] * (len(batches) - 1)
+    for first, second in zip(batches, again, strict=True):
+        np.testing.assert_array_equal(first["state"], second["state"])
+    with make_source(dataset_dir, val_fraction=0.0) as no_split:
+        assert list(no_split.validation_batches(7)) == []
+
+
+def test_split_is_stable_under_learner_seed(dataset_dir: Path) -> None:
+    with make_source(dataset_dir, seed=0) as first, make_source(dataset_dir, seed=9) as second:
+        assert first.validation_episodes == second.validation_episodes
+    keys = [("a.h5", i) for i in range(10)]
+    train, validation = split_episodes(keys, 0.3, split_seed=0)
+    assert len(validation) == 3 and train | validation == set(keys) and not train & validation
+    assert split_episodes(keys, 0.3, split_seed=1)[1] != validation
+
+
+def test_two_datasets_combine_and_mixed_settings_refused(dataset_dir: Path, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    with DatasetWriter(other, make_meta(source="experts.h5")) as writer:
+        writer.add_episode(0, *episode_columns(0, 12))
+    with make_source([dataset_dir, other], max_resident_transitions=1000, val_fraction=0.0) as both:
+        seen = set()
+        for step in range(both.steps_per_epoch):
+            seen.update(both.train_batch(BATCH, step, include_ids=True)["dataset_index"].tolist())
+        assert seen == {0, 1}
+
+    mixed = tmp_path / "mixed"
+    with DatasetWriter(mixed, make_meta(control_mode="pd_ee_delta_pose", source="x.h5")) as writer:
+        writer.add_episode(0, *episode_columns(0, 12))
+    with pytest.raises(ShardError, match="control_mode is 'pd_joint_delta_pos' vs 'pd_ee_delta_pose'"):
+        make_source([dataset_dir, mixed])
+
+
+def test_corrupt_shard_surfaces_in_train_batch(dataset_dir: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for path in dataset_dir.iterdir():
+        (copy / path.name).write_bytes(path.read_bytes())
+    victim = sorted(copy.glob("shard-*.msgpack"))[-1]
+    data = bytearray(victim.read_bytes())
+    data[-40] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    with make_source(copy, max_resident_transitions=1000) as source:
+        with pytest.raises(ShardError, match=victim.name):
+            source.train_batch(BATCH, 0)

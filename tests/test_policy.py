@@ -1,0 +1,203 @@
+"""PointNet, GP2E and the head: shapes for any N, the spec's layer semantics, and a working attention."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from common.config import ConfigError, from_dict
+from common.policy import GP2E, GP2EConfig, PointNet, PolicyConfig, TanhMeanHead, build_policy
+from common.policy.gp2e import FourierRelativeBias
+from common.policy.pointnet import point_features
+
+STATE_DIM = 7
+ACTION_LOW = np.array([-1.0, -1.0, -0.01], dtype=np.float32)
+ACTION_HIGH = np.array([1.0, 1.0, 0.04], dtype=np.float32)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def single_thread():
+    """Tiny tensors gain nothing from threads, and a busy machine makes OpenMP barriers very slow."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_batch(batch: int, points: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    return {
+        "xyz": torch.randn(batch, points, 3, generator=generator) * 0.3,
+        "rgb": torch.rand(batch, points, 3, generator=generator),
+        "state": torch.randn(batch, STATE_DIM, generator=generator),
+    }
+
+
+def gp2e_config(**overrides) -> PolicyConfig:
+    return PolicyConfig(backbone="gp2e", gp2e=GP2EConfig(**overrides))
+
+
+def reference_attention(model: GP2E, c: torch.Tensor, p4: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """Eq. 4 written out with an explicit N x N softmax."""
+    q, k, v = model._heads(model.query(c)), model._heads(model.key(p4)), model._heads(model.value(c))
+    logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]) + bias
+    return (logits.softmax(dim=-1) @ v).transpose(1, 2).flatten(2)
+
+
+@pytest.mark.parametrize("backbone", ["pointnet", "gp2e"])
+@pytest.mark.parametrize("points", [1, 37, 1200, 2400])
+def test_action_shape_for_any_point_count(backbone, points):
+    policy = build_policy(PolicyConfig(backbone=backbone), STATE_DIM, ACTION_LOW, ACTION_HIGH)
+    action = policy(make_batch(2, points))
+    assert action.shape == (2, 3)
+    assert torch.isfinite(action).all()
+
+
+def test_pointnet_is_the_maniskill2_learn_baseline():
+    """Bias-free pointwise layers 6-64-128-512, LayerNorm(eps 1e-6) + ReLU on every layer, max over points,
+    checked against the same function written with kernel-1 Conv1d on (B, C, N)."""
+    model = PointNet()
+    batch = make_batch(3, 50)
+    x = torch.cat([batch["xyz"], batch["rgb"]], dim=-1).transpose(1, 2)  # (B, 6, N)
+    for block, width in zip(model.layers, [64, 128, 512], strict=True):
+        linear, norm = block[0], block[1]
+        assert linear.bias is None and linear.out_features == width and norm.eps == 1e-6
+        x = F.conv1d(x, linear.weight.unsqueeze(-1))
+        x = F.relu(F.layer_norm(x.transpose(1, 2), (width,), norm.weight, norm.bias, 1e-6)).transpose(1, 2)
+    expected = x.amax(dim=2)
+    torch.testing.assert_close(model(batch["xyz"], batch["rgb"]), expected)
+    assert model.feature_dim == 512
+
+
+def test_input_features_take_rgb_as_given():
+    """Observation processing already divides by 255 (and goal points carry -1): no second scaling."""
+    xyz = torch.randn(1, 4, 3)
+    rgb = torch.tensor([[[0.5, 1.0, 0.0], [-1.0, -1.0, -1.0], [0.2, 0.3, 0.4], [1.0, 1.0, 1.0]]])
+    torch.testing.assert_close(point_features(xyz, rgb), torch.cat([xyz, rgb], dim=-1))
+
+
+@pytest.mark.parametrize(("fusion", "channels"), [("p1_p2_p3", 198), ("p2_p3_p4", 704)])
+def test_gp2e_fusion_width(fusion, channels):
+    model = GP2E(GP2EConfig(fusion=fusion))
+    assert model.query.in_features == channels and model.value.in_features == channels
+    assert model.key.in_features == 512
+    batch = make_batch(2, 20)
+    assert model(batch["xyz"], batch["rgb"]).shape == (2, 64 + 512)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        GP2EConfig(num_heads=2, key_dim=8, value_dim=6, fourier_frequencies=5),  # v padded to q/k width
+        GP2EConfig(num_heads=1, key_dim=8, value_dim=64, fourier_frequencies=4),  # q/k padded to v width
+        GP2EConfig(fusion="p2_p3_p4", num_heads=2, key_dim=16, value_dim=16, fourier_frequencies=8),
+    ],
+)
+def test_fourier_bias_attention_equals_explicit_eq4(config):
+    """The folded bias gives exactly softmax(QK^T / sqrt(d_k) + B) V, B a Fourier series of the offsets."""
+    torch.manual_seed(0)
+    model = GP2E(config)
+    bias_module = model.position_bias
+    assert isinstance(bias_module, FourierRelativeBias)
+    xyz = torch.randn(2, 23, 3) * 0.3
+    c = torch.randn(2, 23, model.query.in_features)
+    p4 = torch.randn(2, 23, 512)
+
+    offsets = xyz[:, :, None, :] - xyz[:, None, :, :]
+    phase = offsets @ bias_module.frequencies.t()
+    closed_form = torch.einsum("bijm,hm->bhij", phase.cos(), bias_module.cos_amplitude) + torch.einsum(
+        "bijm,hm->bhij", phase.sin(), bias_module.sin_amplitude
+    )
+    torch.testing.assert_close(bias_module.dense(xyz), closed_form, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        bias_module.dense(xyz + torch.tensor([0.7, -0.2, 1.5])), closed_form, atol=1e-4, rtol=1e-4
+    )
+    torch.testing.assert_close(
+        model.attention(c, p4, xyz), reference_attention(model, c, p4, closed_form), atol=1e-5, rtol=1e-4
+    )
+
+
+def test_mlp_bias_attention_equals_explicit_eq4_across_chunks():
+    torch.manual_seed(0)
+    model = GP2E(GP2EConfig(position_bias="mlp", num_heads=2, key_dim=8, value_dim=8, query_chunk=5))
+    xyz = torch.randn(2, 23, 3) * 0.3
+    c = torch.randn(2, 23, 198, requires_grad=True)
+    p4 = torch.randn(2, 23, 512)
+    offsets = xyz[:, :, None, :] - xyz[:, None, :, :]
+    bias = model.position_bias.second(F.relu(model.position_bias.first(offsets))).permute(0, 3, 1, 2)
+    output = model.attention(c, p4, xyz)
+    torch.testing.assert_close(output, reference_attention(model, c, p4, bias), atol=1e-5, rtol=1e-4)
+    output.sum().backward()  # through the checkpointed chunks
+    assert model.position_bias.first.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("position_bias", ["fourier", "mlp", "none"])
+def test_gp2e_attention_is_not_degenerate(position_bias):
+    """Gradients reach the query and key projections (a softmax over one element would give none), and
+    moving one far-away point changes the attended feature G of every other point, which P4 cannot."""
+    torch.manual_seed(0)
+    policy = build_policy(gp2e_config(position_bias=position_bias), STATE_DIM, ACTION_LOW, ACTION_HIGH)
+    model = policy.backbone
+    batch = make_batch(2, 64)
+    model(batch["xyz"], batch["rgb"]).pow(2).sum().backward()
+    for projection in (model.query, model.key, model.value):
+        assert projection.weight.grad.abs().sum() > 0
+    if position_bias != "none":
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.position_bias.parameters())
+
+    with torch.no_grad():
+        g_before, p4_before = model.encode_points(batch["xyz"], batch["rgb"])
+        moved_xyz, moved_rgb = batch["xyz"].clone(), batch["rgb"].clone()
+        moved_xyz[:, -1] += torch.tensor([3.0, -2.0, 1.0])
+        moved_rgb[:, -1] = 1.0 - moved_rgb[:, -1]
+        g_after, p4_after = model.encode_points(moved_xyz, moved_rgb)
+        others = slice(0, -1)
+        torch.testing.assert_close(p4_after[:, others], p4_before[:, others])
+        change = (g_after[:, others] - g_before[:, others]).abs().amax(dim=-1)
+        assert (change > 1e-4).all(), "every other point's G must depend on the moved point"
+        global_before = model(batch["xyz"], batch["rgb"])
+        global_after = model(moved_xyz, moved_rgb)
+        assert not torch.allclose(
+            global_before[:, : model.config.value_dim], global_after[:, : model.config.value_dim]
+        )
+
+
+def test_gp2e_rejects_bad_options_by_key():
+    with pytest.raises(ConfigError, match="key_dim"):
+        from_dict(PolicyConfig, {"backbone": "gp2e", "gp2e": {"key_dim": 30, "num_heads": 4}})
+    with pytest.raises(ConfigError, match="policy.gp2e.fusion"):
+        from_dict(PolicyConfig, {"gp2e": {"fusion": "p1_p4"}}, prefix="policy")
+    config = from_dict(
+        PolicyConfig, {"backbone": "gp2e", "gp2e": {"fusion": "p2_p3_p4", "position_bias": "mlp"}}
+    )
+    assert isinstance(build_policy(config, STATE_DIM, ACTION_LOW, ACTION_HIGH).backbone, GP2E)
+
+
+def test_head_starts_at_the_middle_and_respects_bounds():
+    head = TanhMeanHead(16, ACTION_LOW, ACTION_HIGH)
+    output_layer = head.mlp[-1]
+    assert torch.count_nonzero(output_layer.bias) == 0
+    assert output_layer.weight.abs().max() <= 0.01 / math.sqrt(256) + 1e-9  # default init bound x 0.01
+    middle = (torch.from_numpy(ACTION_LOW) + torch.from_numpy(ACTION_HIGH)) / 2
+    torch.testing.assert_close(head(torch.randn(32, 16)), middle.expand(32, -1), atol=0.01, rtol=0)
+
+    with torch.no_grad():
+        output_layer.weight.normal_(std=10.0)
+    extreme = torch.cat([torch.full((8, 16), 1e6), torch.full((8, 16), -1e6), torch.randn(8, 16) * 1e4])
+    action = head(extreme)
+    low, high = torch.from_numpy(ACTION_LOW), torch.from_numpy(ACTION_HIGH)
+    assert (action >= low).all() and (action <= high).all()
+    assert torch.isclose(action, high).any() and torch.isclose(action, low).any()
+
+
+def test_policy_mean_is_deterministic_and_act_builds_no_graph():
+    policy = build_policy(PolicyConfig(backbone="gp2e"), STATE_DIM, ACTION_LOW, ACTION_HIGH)
+    batch = make_batch(4, 30)
+    first = policy.act(batch)
+    assert not first.requires_grad
+    torch.testing.assert_close(policy.act(batch), first, rtol=0, atol=0)
+    torch.testing.assert_close(policy(batch).detach(), first, rtol=0, atol=0)

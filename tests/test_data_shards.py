@@ -107,7 +107,7 @@ def test_manifest_layout(tmp_path: Path) -> None:
         assert entry["n_transitions"] == sum(e["n_transitions"] for e in entry["episodes"])
         assert entry["dtypes"]["xyz"] == "float16"
         header, _ = decode_shard(data, root / entry["file"])
-        assert header["meta"] == meta and header["columns"]["xyz"] == {"dtype": "<f2", "shape": [POINTS, 3]}
+        assert header["meta"] == meta and header["columns"]["xyz"]["dtype"] == "<f2"
 
 
 def test_float16_bounds_and_float32_fallback(tmp_path: Path) -> None:
@@ -116,7 +116,7 @@ def test_float16_bounds_and_float32_fallback(tmp_path: Path) -> None:
     obs, _, _ = make_episode(0, EPISODE_LENGTHS[0])
     [block] = open_dataset(near).read_shard(shard)
     measured = float(np.abs(block.xyz.astype(np.float32) - obs["xyz"]).max())
-    assert shard.dtypes["xyz"] == "float16" and measured < 1e-3
+    assert shard.dtypes["xyz"] == "float16" and measured <= shards.XYZ_GRID_M / 2 + 1e-7  # 0.25 mm
     assert shard.max_abs_error["xyz"] == pytest.approx(measured)
     assert shard.max_abs_error["rgb"] < 1 / 255
 

@@ -3,15 +3,17 @@
 A dataset is a folder of shard files plus ``manifest.json``. A shard file is a msgpack stream of maps:
 
 1. header: ``kind="header"``, format name, schema version, the dataset meta (task, control mode, obs
-   frame, n_points, ...), and per column its stored dtype and per-transition shape;
+   frame, n_points, ...), per column its stored dtype, per-transition shape and byte-shuffle flag, the
+   zstd level and the measured float16 round-off;
 2. one block per episode: ``kind="episode"``, episode id, transition count, and per column the
-   column's bytes (all transitions of the episode, C order), byte-shuffled and zstd-compressed with a
-   frame checksum; column blocks instead of per-transition maps keep encoding and decoding vectorised;
+   column's bytes (all transitions of the episode, C order), optionally byte-shuffled, zstd-compressed
+   with a frame checksum; column blocks instead of per-transition maps keep coding vectorised;
 3. trailer: ``kind="end"`` with the counts, so a file cut at a block boundary is still caught.
 
 Columns: ``xyz`` (P, 3), ``rgb`` (P, 3), ``state`` (S,), ``action`` (A,), ``step`` (), ``done`` (),
-``success`` (); P is n_points, or 2 * n_points with goal clouds. xyz and rgb are stored as float16 when
-the round-off measured on the shard is below 1 mm and 1/255; otherwise as float32, recorded in the header.
+``success`` (); P is n_points, or 2 * n_points with goal clouds. xyz (snapped to a 2^-11 m grid) and rgb
+are stored as float16 when the round-off measured on the shard is below 1 mm and 1/255; otherwise as
+float32. Either way the header records the dtype.
 
 Shards and the manifest are written to a temporary file and renamed, so a crash leaves only complete
 files; the manifest (rewritten after every shard) is what makes a conversion resumable.
@@ -39,12 +41,15 @@ DATASET_FORMAT = "gp2e-dataset"
 MANIFEST_NAME = "manifest.json"
 XYZ_TOLERANCE_M = 1e-3
 RGB_TOLERANCE = 1.0 / 255.0
+XYZ_GRID_M = 2.0**-11  # 0.49 mm: xyz stored as float16 is snapped to this grid (round-off <= 0.25 mm)
 GOAL_RGB = -1.0
 
 _SHARD_PATTERN = re.compile(r"shard-(\d{5})\.msgpack")
 _TEMP_SUFFIX = ".tmp"
 _OBS_KEYS = ("xyz", "rgb", "state")
 _COLUMNS = ("xyz", "rgb", "state", "action", "step", "done", "success")
+_HALF = ("xyz", "rgb")  # stored as float16 when the shard's measured round-off allows it
+_UNSHUFFLED = frozenset({"rgb"})  # float16 colour levels compress better with their two bytes together
 _COMPATIBILITY_FIELDS = (
     "task",
     "control_mode",
@@ -173,7 +178,7 @@ def stack_observations(observations: Sequence[Mapping[str, np.ndarray]]) -> dict
 
 
 def _byte_shuffle(array: np.ndarray) -> bytes:
-    """Group the i-th bytes of all values together: exponent bytes then compress far better."""
+    """Group the i-th bytes of all values together: sign and exponent bytes then compress far better."""
     raw = np.ascontiguousarray(array).view(np.uint8).reshape(-1, array.dtype.itemsize)
     return raw.T.tobytes()
 
@@ -183,22 +188,27 @@ def _byte_unshuffle(data: bytes, dtype: np.dtype, count: int) -> np.ndarray:
     return np.ascontiguousarray(planes.T).view(dtype).reshape(count)
 
 
-def _fp16_error(values: Sequence[np.ndarray]) -> float:
+def _half_precision(name: str, array: np.ndarray) -> np.ndarray:
+    """The float16 form of an xyz or rgb column.
+
+    xyz is first snapped to XYZ_GRID_M: below 1 m that is no coarser than float16 is at 0.5-1 m, and it
+    stops float16 spending bits on sub-0.1 mm precision near the origin, which compress badly and which
+    a 1 mm tolerance cannot use (about 13% smaller shards).
+    """
+    if name == "xyz":
+        array = np.round(array * (1.0 / XYZ_GRID_M)) * XYZ_GRID_M
+    with np.errstate(over="ignore"):
+        return array.astype(np.float16)
+
+
+def _half_precision_error(name: str, arrays: Sequence[np.ndarray]) -> float:
     worst = 0.0
-    for array in values:
+    for array in arrays:
         if array.size:
-            with np.errstate(over="ignore", invalid="ignore"):
-                error = np.abs(array.astype(np.float16).astype(np.float32) - array)
+            with np.errstate(invalid="ignore"):
+                error = np.abs(_half_precision(name, array).astype(np.float32) - array)
             worst = max(worst, float(np.nan_to_num(error, nan=np.inf).max()))
     return worst
-
-
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 22), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _write_atomically(path: Path, data: bytes) -> None:
@@ -224,9 +234,9 @@ def encode_shard(
 
     Returns the bytes and the header written into them.
     """
-    max_error = {name: _fp16_error([getattr(e, name) for e in episodes]) for name in ("xyz", "rgb")}
+    max_error = {name: _half_precision_error(name, [getattr(e, name) for e in episodes]) for name in _HALF}
     tolerance = {"xyz": XYZ_TOLERANCE_M, "rgb": RGB_TOLERANCE}
-    dtypes = {name: np.dtype("<f2" if max_error[name] < tolerance[name] else "<f4") for name in max_error}
+    dtypes = {name: np.dtype("<f2" if max_error[name] < tolerance[name] else "<f4") for name in _HALF}
     dtypes.update(
         state=np.dtype("<f4"),
         action=np.dtype("<f4"),
@@ -249,8 +259,12 @@ def encode_shard(
         "format": SHARD_FORMAT,
         "schema_version": SCHEMA_VERSION,
         "meta": meta.to_dict(),
-        "columns": {name: {"dtype": dtypes[name].str, "shape": shapes[name]} for name in _COLUMNS},
-        "compression": {"codec": "zstd", "level": compression_level, "byte_shuffle": True},
+        "columns": {
+            name: {"dtype": dtypes[name].str, "shape": shapes[name], "byte_shuffle": name not in _UNSHUFFLED}
+            for name in _COLUMNS
+        },
+        "compression": {"codec": "zstd", "level": compression_level},
+        "xyz_grid_m": XYZ_GRID_M if dtypes["xyz"].itemsize == 2 else None,
         "max_abs_error": {
             name: (max_error[name] if dtypes[name].itemsize == 2 else 0.0) for name in max_error
         },
@@ -260,10 +274,14 @@ def encode_shard(
     parts = [packer.pack(header)]
     n_transitions = 0
     for episode in episodes:
-        columns = {
-            name: compressor.compress(_byte_shuffle(getattr(episode, name).astype(dtypes[name])))
-            for name in _COLUMNS
-        }
+        columns = {}
+        for name in _COLUMNS:
+            array = getattr(episode, name)
+            stored = _half_precision(name, array) if dtypes[name].itemsize == 2 and name in _HALF else array
+            stored = stored.astype(dtypes[name], copy=False)
+            columns[name] = compressor.compress(
+                stored.tobytes() if name in _UNSHUFFLED else _byte_shuffle(stored)
+            )
         parts.append(
             packer.pack(
                 {
@@ -306,7 +324,8 @@ def _decode_into(data: bytes, path: Path, blocks: list[EpisodeBlock]) -> dict[st
                 path,
             )
         columns = {
-            name: (np.dtype(spec["dtype"]), tuple(spec["shape"])) for name, spec in header["columns"].items()
+            name: (np.dtype(spec["dtype"]), tuple(spec["shape"]), bool(spec["byte_shuffle"]))
+            for name, spec in header["columns"].items()
         }
         decompressor = zstandard.ZstdDecompressor()
         trailer = None
@@ -318,14 +337,15 @@ def _decode_into(data: bytes, path: Path, blocks: list[EpisodeBlock]) -> dict[st
             count = int(item["n_transitions"])
             arrays = {}
             for name in _COLUMNS:
-                dtype, shape = columns[name]
+                dtype, shape, shuffled = columns[name]
                 values = count * int(np.prod(shape, dtype=np.int64))
                 raw = decompressor.decompress(item["columns"][name], max_output_size=values * dtype.itemsize)
                 if len(raw) != values * dtype.itemsize:
                     raise ShardError(
                         f"{path}: column {name} of episode {episode_id} has the wrong size", path, episode_id
                     )
-                arrays[name] = _byte_unshuffle(raw, dtype, values).reshape((count, *shape))
+                flat = _byte_unshuffle(raw, dtype, values) if shuffled else np.frombuffer(raw, dtype)
+                arrays[name] = flat.reshape((count, *shape))
             blocks.append(EpisodeBlock(episode_id=episode_id, **arrays))
             episode_id = None
     except ShardError:

@@ -13,6 +13,7 @@ ends with the same weights as one that never stopped.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import os
 import random
@@ -37,6 +38,7 @@ from learner.checkpoint import (
 )
 
 logger = logging.getLogger(__name__)
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # glibc mallopt parameters (malloc.h)
 
 
 @dataclass
@@ -53,6 +55,8 @@ class TrainerConfig:
     compile: bool = False
     # torch.use_deterministic_algorithms (warn-only, so a GPU op without a deterministic kernel still runs).
     deterministic: bool = True
+    # On CPU, keep freed activation memory in the process for the next step (see keep_host_memory).
+    keep_host_memory: bool = True
 
     def __post_init__(self) -> None:
         if self.lr <= 0:
@@ -72,6 +76,21 @@ class RoundStats:
     validation_loss: float | None
     samples_per_second: float
     seconds: float
+
+
+def keep_host_memory() -> bool:
+    """Make glibc serve large tensors from its heap and never hand freed memory back to the OS.
+
+    By default every tensor above 32 MB is a fresh mmap, so each CPU training step page-faults and
+    zeroes all of its activations again; that costs about a third of a PointNet step at N = 1200. The
+    price is that the process keeps its peak memory. Process-wide; False where the C library is not
+    glibc.
+    """
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):
+        return False
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, -1))
 
 
 def seed_everything(seed: int) -> None:
@@ -98,6 +117,8 @@ class Trainer:
             if self.device.type == "cuda":
                 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True, warn_only=True)
+        if config.keep_host_memory and self.device.type == "cpu" and not keep_host_memory():
+            logger.info("keep_host_memory: not a glibc process; allocations stay as they are")
         seed_everything(seed)
         self.policy = build_policy(policy_config, source.state_dim, source.action_low, source.action_high)
         self.policy.to(self.device)

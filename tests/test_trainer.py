@@ -69,9 +69,14 @@ def source() -> InMemoryBatchSource:
 
 
 def small_config(**overrides) -> TrainerConfig:
-    return TrainerConfig(
-        **{"batch_size": 16, "updates_per_round": 3, "validation_batch_size": 32, **overrides}
-    )
+    """Small rounds; the process-wide allocator setting stays off in the shared test process."""
+    defaults = {
+        "batch_size": 16,
+        "updates_per_round": 3,
+        "validation_batch_size": 32,
+        "keep_host_memory": False,
+    }
+    return TrainerConfig(**{**defaults, **overrides})
 
 
 def assert_same_training_state(a: Trainer, b: Trainer) -> None:

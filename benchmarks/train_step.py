@@ -1,0 +1,255 @@
+"""Throughput of one BC training step (forward, MSE, backward, Adam) for PointNet and GP2E.
+
+For each backbone: samples/s at N points (batch 256 unless it does not fit; the batch used is printed),
+the analytic FLOPs of the step, and the achieved FLOP/s as a fraction of a large fp32 matmul timed in
+the same run. Targets (from the issue): GP2E >= 0.3 of the matmul peak on CPU, and a GP2E step at most
+3x a PointNet step. This is a benchmark: it prints PASS or MISS, it does not fail.
+
+FLOP counting: a multiply-add is 2 FLOPs. Forward = pointwise layers + LayerNorm (8 per element) + ReLU
+(1) + max pooling (1) + Q/K/V projections + the Fourier bias columns (or the pairwise bias MLP) + QK^T
+and AV at the widths the kernel really runs (after zero-padding) + softmax (5 per logit) + head. A step
+is counted as 3 x forward (backward = 2 x forward) plus 12 FLOPs per parameter for Adam. The fused
+attention backward recomputes QK^T, so the true work is a little higher than counted.
+
+Memory: on CPU each backbone runs in its own process and reports that process's peak resident set
+(getrusage ru_maxrss) and its rise during the timed steps (activations, gradients, optimizer state);
+on CUDA it reports torch.cuda.max_memory_allocated.
+
+    python benchmarks/train_step.py            # N = 1200, batch 256
+    python benchmarks/train_step.py --quick    # small smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.data.source import InMemoryBatchSource
+from common.policy import GP2EConfig, PolicyConfig
+from common.policy.gp2e import FUSED_CHANNELS, P2_CHANNELS, P3_CHANNELS, P4_CHANNELS
+from common.policy.pointnet import POINT_CHANNELS
+from learner.trainer import Trainer, TrainerConfig
+
+STATE_DIM, ACTION_DIM = 25, 8
+LAYER_NORM_FLOPS, SOFTMAX_FLOPS, ADAM_FLOPS = 8, 5, 12
+GP2E_TARGET_OF_PEAK, STEP_RATIO_TARGET = 0.3, 3.0
+
+
+def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim: int) -> dict[str, float]:
+    """Analytic forward FLOPs per sample, by component."""
+    n = points
+    widths = [POINT_CHANNELS, P2_CHANNELS, P3_CHANNELS, P4_CHANNELS]
+    flops = {
+        "pointwise layers": 2.0 * n * sum(a * b for a, b in zip(widths[:-1], widths[1:], strict=True)),
+        "layernorm+relu": (LAYER_NORM_FLOPS + 1.0) * n * sum(widths[1:]),
+        "max pool": float(n * P4_CHANNELS),
+    }
+    feature = P4_CHANNELS
+    if config.backbone == "gp2e":
+        g = config.gp2e
+        fused = FUSED_CHANNELS[g.fusion]
+        heads, key_head, value_head = g.num_heads, g.key_dim // g.num_heads, g.value_dim // g.num_heads
+        bias_width = 2 * g.fourier_frequencies if g.position_bias == "fourier" else 0
+        kernel_width = max(key_head + bias_width, value_head)  # the kernel runs q, k, v at one width
+        flops["q/k/v projections"] = (
+            2.0 * n * (fused * g.key_dim + P4_CHANNELS * g.key_dim + fused * g.value_dim)
+        )
+        if g.position_bias == "fourier":
+            flops["position bias"] = n * (
+                2.0 * 3 * g.fourier_frequencies
+                + 2 * g.fourier_frequencies
+                + 8 * heads * g.fourier_frequencies
+            )
+        elif g.position_bias == "mlp":
+            flops["position bias"] = 4.0 * n * 3 * g.mlp_hidden + n * n * g.mlp_hidden * (3 + 2 * heads)
+        flops["attention QK^T"] = 2.0 * heads * n * n * kernel_width
+        flops["attention AV"] = 2.0 * heads * n * n * kernel_width
+        flops["softmax"] = float(SOFTMAX_FLOPS * heads * n * n)
+        flops["max pool"] += n * g.value_dim
+        feature += g.value_dim
+    head_widths = [feature + state_dim, *config.head_hidden, action_dim]
+    flops["head"] = 2.0 * sum(a * b for a, b in zip(head_widths[:-1], head_widths[1:], strict=True))
+    return flops
+
+
+def matmul_peak(size: int, repeats: int, device: torch.device) -> float:
+    """Best fp32 FLOP/s of a size x size x size matmul."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    best = math.inf
+    for _ in range(repeats + 1):
+        synchronize(device)
+        start = time.perf_counter()
+        a @ b
+        synchronize(device)
+        best = min(best, time.perf_counter() - start)
+    return 2.0 * size**3 / best
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def max_rss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
+    """Time ``spec['repeats']`` training steps of one backbone on a fixed synthetic batch."""
+    device = torch.device(spec["device"])
+    policy_config = PolicyConfig(backbone=spec["backbone"], gp2e=GP2EConfig(**spec["gp2e"]))
+    batch_size, points = spec["batch"], spec["points"]
+    rng = np.random.default_rng(0)
+    arrays = {
+        "xyz": rng.normal(scale=0.3, size=(batch_size, points, 3)).astype(np.float32),
+        "rgb": rng.random((batch_size, points, 3), dtype=np.float32),
+        "state": rng.normal(size=(batch_size, STATE_DIM)).astype(np.float32),
+        "action": rng.uniform(-1, 1, size=(batch_size, ACTION_DIM)).astype(np.float32),
+    }
+    source = InMemoryBatchSource(arrays, np.arange(batch_size), val_fraction=0.0)
+    config = TrainerConfig(
+        batch_size=batch_size,
+        amp=spec["amp"],
+        compile=spec["compile"],
+        keep_host_memory=spec["keep_host_memory"],
+    )
+    trainer = Trainer(config, policy_config, source, device)
+    batch = trainer._to_device(source.train_batch(batch_size, 0))
+    peak = matmul_peak(spec["matmul_size"], 2, device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    rss_before = max_rss_bytes()
+    times = []
+    for index in range(spec["warmup"] + spec["repeats"]):
+        synchronize(device)
+        start = time.perf_counter()
+        trainer.update(batch)
+        synchronize(device)
+        if index >= spec["warmup"]:
+            times.append(time.perf_counter() - start)
+    if device.type == "cuda":
+        memory = {"peak_bytes": torch.cuda.max_memory_allocated(device), "kind": "cuda max_memory_allocated"}
+    else:
+        memory = {"peak_bytes": max_rss_bytes(), "rise_bytes": max_rss_bytes() - rss_before, "kind": "maxrss"}
+    parameters = sum(p.numel() for p in trainer.policy.parameters())
+    return {"step_seconds": statistics.median(times), "matmul_peak": peak, "parameters": parameters, **memory}
+
+
+def measure(spec: dict[str, Any]) -> dict[str, Any]:
+    """Run one backbone in a child process (its own memory peak); halve the batch until it fits."""
+    while True:
+        child = subprocess.run(
+            [sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True
+        )
+        if child.returncode == 0:
+            return {**spec, **json.loads(child.stdout.strip().splitlines()[-1])}
+        if spec["batch"] == 1:
+            raise RuntimeError(f"{spec['backbone']} does not run even at batch 1:\n{child.stderr[-2000:]}")
+        reason = (child.stderr.strip().splitlines() or [f"exit status {child.returncode}"])[-1]
+        print(f"{spec['backbone']}: batch {spec['batch']} failed ({reason}); halving")
+        spec = {**spec, "batch": spec["batch"] // 2}
+
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="batch 32, small matmul, few steps")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--points", type=int, default=1200)
+    parser.add_argument("--repeats", type=int, default=3, help="timed steps per run (the median counts)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=2,
+        help="alternating runs per backbone (the fastest counts; noisy neighbours)",
+    )
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--amp", action="store_true", help="bfloat16 autocast (GPU)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the forward (GPU)")
+    parser.add_argument(
+        "--gp2e", default="{}", help="GP2EConfig overrides as JSON, e.g. '{\"value_dim\": 128}'"
+    )
+    parser.add_argument(
+        "--no-keep-host-memory", action="store_true", help="leave glibc's mmap-per-large-tensor default"
+    )
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(run_worker(json.loads(args.worker))))
+        return
+
+    base = {
+        "device": args.device,
+        "batch": 32 if args.quick else args.batch,
+        "points": args.points,
+        "warmup": 1,
+        "repeats": 2 if args.quick else args.repeats,
+        "matmul_size": 1024 if args.quick else 4096,
+        "amp": args.amp,
+        "compile": args.compile,
+        "keep_host_memory": not args.no_keep_host_memory,
+        "gp2e": json.loads(args.gp2e),
+    }
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    runs = [measure({**base, "backbone": name}) for _ in range(args.rounds) for name in ("pointnet", "gp2e")]
+    peak = max(r["matmul_peak"] for r in runs)
+    results = [
+        min((r for r in runs if r["backbone"] == name), key=lambda r: r["step_seconds"])
+        for name in ("pointnet", "gp2e")
+    ]
+
+    threads = torch.get_num_threads()
+    print(f"device {args.device}, {threads} threads, torch {torch.__version__}, N = {args.points}")
+    print(f"load average before the run (other processes compete for the cores): {load}")
+    print(f"matmul peak (fp32 {base['matmul_size']}^3, best over all runs): {peak / 1e9:.1f} GFLOP/s")
+    print(
+        f"{'backbone':<9} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'GFLOP/step':>11} "
+        f"{'GFLOP/s':>8} {'of peak':>8} {'peak mem':>9} {'step rise':>9}"
+    )
+    for r in results:
+        config = PolicyConfig(backbone=r["backbone"], gp2e=GP2EConfig(**r["gp2e"]))
+        forward = forward_flops(config, r["points"], STATE_DIM, ACTION_DIM)
+        r["step_flops"] = 3 * r["batch"] * sum(forward.values()) + ADAM_FLOPS * r["parameters"]
+        r["achieved"] = r["step_flops"] / r["step_seconds"]
+        rise = f"{r['rise_bytes'] / 2**30:.2f} GiB" if "rise_bytes" in r else "-"
+        print(
+            f"{r['backbone']:<9} {r['batch']:>5} {1e3 * r['step_seconds']:>9.1f} "
+            f"{r['batch'] / r['step_seconds']:>10.1f} {r['step_flops'] / 1e9:>11.1f} "
+            f"{r['achieved'] / 1e9:>8.1f} "
+            f"{r['achieved'] / peak:>8.2f} {r['peak_bytes'] / 2**30:>5.2f} GiB {rise:>9}"
+        )
+        shares = ", ".join(f"{k} {v / sum(forward.values()):.0%}" for k, v in forward.items())
+        print(f"    forward FLOPs: {shares}")
+    print(f"memory: {results[0]['kind']}")
+
+    pointnet, gp2e = results
+    ratio = (gp2e["step_seconds"] / gp2e["batch"]) / (pointnet["step_seconds"] / pointnet["batch"])
+    of_peak = gp2e["achieved"] / peak
+    same_batch = "" if gp2e["batch"] == pointnet["batch"] else " (per sample, batches differ)"
+    print(
+        f"GP2E / PointNet step time{same_batch}: {ratio:.2f}x  target <= {STEP_RATIO_TARGET}x: "
+        f"{verdict(ratio <= STEP_RATIO_TARGET)}"
+    )
+    print(
+        f"GP2E achieved / matmul peak: {of_peak:.2f}  target >= {GP2E_TARGET_OF_PEAK}: "
+        f"{verdict(of_peak >= GP2E_TARGET_OF_PEAK)}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -55,6 +55,9 @@ class LoaderConfig:
     max_resident_transitions: int = 65536  # ~1 GB at 1200 points stored as float16
     schedule_batch_size: int = 256
     prefetch: bool = True
+    # Threads decoding the shards of a window in parallel (zstd, sha256 and numpy copies release the GIL):
+    # a trainer consuming B * steps/s transitions needs about that many decoded per second when streaming.
+    load_threads: int = 4
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.val_fraction < 1.0:
@@ -63,8 +66,9 @@ class LoaderConfig:
             raise ValueError(
                 f"max_resident_transitions must be positive, got {self.max_resident_transitions}"
             )
-        if self.schedule_batch_size <= 0:
-            raise ValueError(f"schedule_batch_size must be positive, got {self.schedule_batch_size}")
+        for name in ("schedule_batch_size", "load_threads"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ class _ActiveWindow:
     """Everything a batch of this window needs; immutable, so the batch thread may hold it safely."""
 
     key: tuple[int, int]
+    shard_ids: tuple[int, ...]
     shards: tuple[_ResidentShard, ...]
     offsets: np.ndarray
     row_order: np.ndarray
@@ -227,11 +232,12 @@ class ShardBatchSource:
         self._reserved = 0
         self._active: _ActiveWindow | None = None
         self._next_key: tuple[int, int] | None = None
-        self._next_future: Future[dict[int, _ResidentShard]] | None = None
+        self._next_future: Future[_ActiveWindow] | None = None
         self._batch_key: tuple[int, int] | None = None
         self._batch_future: Future[dict[str, np.ndarray]] | None = None
         self._window_pool = ThreadPoolExecutor(1, "shard-prefetch") if self.config.prefetch else None
         self._batch_pool = ThreadPoolExecutor(1, "batch-prefetch") if self.config.prefetch else None
+        self._read_pool = ThreadPoolExecutor(self.config.load_threads, "shard-read")
 
     def _build_schedule(self) -> _Schedule:
         budget = self.config.max_resident_transitions
@@ -267,10 +273,10 @@ class ShardBatchSource:
         if batch_size <= 0 or step < 0:
             raise ValueError(f"batch_size must be positive and step non-negative, got {batch_size}, {step}")
         started = time.perf_counter()
+        window = self._window_for(step)
         if self._batch_future is not None and self._batch_key == (batch_size, step):
             batch = self._batch_future.result()
         else:
-            window = self._window_for(step)
             batch = _assemble(window, batch_size, step, include_ids=True)
         self.wait_seconds += time.perf_counter() - started
         self._batch_key, self._batch_future = None, None
@@ -319,7 +325,7 @@ class ShardBatchSource:
 
     def close(self) -> None:
         """Stop the prefetch threads (waits for a load in progress)."""
-        for pool in (self._window_pool, self._batch_pool):
+        for pool in (self._window_pool, self._batch_pool, self._read_pool):
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
 
@@ -334,63 +340,63 @@ class ShardBatchSource:
         if self._active is not None and self._active.key == key:
             return self._active
         if self._next_future is not None and self._next_key == key:
-            loaded = self._next_future.result()
-            self._next_future, self._next_key = None, None
-            self._activate(key, loaded)
+            window = self._next_future.result()
         else:
             if self._next_future is not None:
                 wait([self._next_future])  # a jump (resume, skipped steps): the stray load is discarded
-                self._next_future, self._next_key = None, None
-            window = self._schedule.windows(key[0])[key[1]]
-            self._resident = {i: self._resident[i] for i in window.shard_ids if i in self._resident}
+            spec = self._schedule.windows(key[0])[key[1]]
+            self._resident = {i: self._resident[i] for i in spec.shard_ids if i in self._resident}
             self._active, self._reserved = None, 0
-            missing = [i for i in window.shard_ids if i not in self._resident]
-            self._reserve(missing)
-            self._activate(key, self._load(missing, set()))
-        self._start_window_prefetch()
-        assert self._active is not None
-        return self._active
-
-    def _activate(self, key: tuple[int, int], loaded: dict[int, _ResidentShard]) -> None:
-        window = self._schedule.windows(key[0])[key[1]]
+            self._reserve([i for i in spec.shard_ids if i not in self._resident])
+            window = self._build_window(key, spec, dict(self._resident))
+        self._next_future, self._next_key = None, None
+        self._active = window
+        self._resident = dict(zip(window.shard_ids, window.shards, strict=True))
         self._reserved = 0
-        self._resident = {
-            i: self._resident[i] if i in self._resident else loaded[i] for i in window.shard_ids
-        }
-        shards = tuple(self._resident[i] for i in window.shard_ids)
-        sizes = [self._shards[i].n_train for i in window.shard_ids]
-        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        rows = np.random.default_rng([self.seed, _ROW_ORDER_STREAM, *key]).permutation(int(offsets[-1]))
-        first_step = key[0] * self._schedule.steps_per_epoch + window.first_step
-        self._active = _ActiveWindow(key, shards, offsets, rows, first_step, window.n_steps)
+        self._start_window_prefetch()
+        return window
 
     def _start_window_prefetch(self) -> None:
-        if self._window_pool is None or self._next_future is not None or self._active is None:
+        if self._window_pool is None or self._active is None:
             return
         key = self._schedule.following(*self._active.key)
-        shard_ids = self._schedule.windows(key[0])[key[1]].shard_ids
-        have = set(self._resident)
-        self._reserve([i for i in shard_ids if i not in have])
+        spec = self._schedule.windows(key[0])[key[1]]
+        shared = {i: self._resident[i] for i in spec.shard_ids if i in self._resident}
+        self._reserve([i for i in spec.shard_ids if i not in shared])
         self._next_key = key
-        self._next_future = self._window_pool.submit(self._load, shard_ids, have)
+        self._next_future = self._window_pool.submit(self._build_window, key, spec, shared)
 
     def _prefetch_after(self, batch_size: int, step: int) -> None:
+        """Start assembling the next step's batch, also across a window boundary once that window is in."""
         window = self._active
         if self._batch_pool is None or window is None:
             return
         if step + 1 < window.first_step + window.n_steps:
-            self._batch_key = (batch_size, step + 1)
-            self._batch_future = self._batch_pool.submit(_assemble, window, batch_size, step + 1, True)
+            source: _ActiveWindow | Future[_ActiveWindow] = window
+        elif self._next_future is not None and self._schedule.locate(step + 1) == self._next_key:
+            source = self._next_future
+        else:
+            return
+        self._batch_key = (batch_size, step + 1)
+        self._batch_future = self._batch_pool.submit(_assemble_when_ready, source, batch_size, step + 1)
 
     def _reserve(self, shard_ids: Sequence[int]) -> None:
         self._reserved += sum(self._shards[i].n_train for i in shard_ids)
         self.peak_resident_transitions = max(self.peak_resident_transitions, self.resident_transitions)
 
-    def _load(self, shard_ids: Sequence[int], skip: set[int]) -> dict[int, _ResidentShard]:
-        """Read, verify and keep the training rows of shards (runs on the prefetch thread)."""
-        loaded = {i: self._read_train_rows(i) for i in shard_ids if i not in skip}
+    def _build_window(
+        self, key: tuple[int, int], spec: _Window, shared: dict[int, _ResidentShard]
+    ) -> _ActiveWindow:
+        """Read, verify and keep the training rows the window lacks; runs on the prefetch thread."""
+        missing = [i for i in spec.shard_ids if i not in shared]
+        loaded = dict(zip(missing, self._read_pool.map(self._read_train_rows, missing), strict=True))
         self.shards_loaded += len(loaded)
-        return loaded
+        shards = tuple(shared[i] if i in shared else loaded[i] for i in spec.shard_ids)
+        sizes = [self._shards[i].n_train for i in spec.shard_ids]
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        rows = np.random.default_rng([self.seed, _ROW_ORDER_STREAM, *key]).permutation(int(offsets[-1]))
+        first_step = key[0] * self._schedule.steps_per_epoch + spec.first_step
+        return _ActiveWindow(key, spec.shard_ids, shards, offsets, rows, first_step, spec.n_steps)
 
     def _read_train_rows(self, shard_id: int) -> _ResidentShard:
         ref = self._shards[shard_id]
@@ -433,6 +439,13 @@ def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bo
     if include_ids:
         batch.update(episode_id=episode_id, step_index=step_index, dataset_index=dataset_index)
     return batch
+
+
+def _assemble_when_ready(
+    source: _ActiveWindow | Future[_ActiveWindow], batch_size: int, step: int
+) -> dict[str, np.ndarray]:
+    window = source.result() if isinstance(source, Future) else source
+    return _assemble(window, batch_size, step, include_ids=True)
 
 
 def _as_batch(joined: dict[str, np.ndarray], size: int, include_ids: bool) -> dict[str, np.ndarray]:

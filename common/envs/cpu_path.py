@@ -268,18 +268,47 @@ engine = sapien.Engine()
 renderer = sapien.SapienRenderer(offscreen_only=True)
 engine.set_renderer(renderer)
 scene = engine.create_scene()
+scene.set_ambient_light([0.5, 0.5, 0.5])
+builder = scene.create_actor_builder()
+builder.add_box_visual(half_size=[0.1, 0.1, 0.1])
+builder.build_kinematic()
 camera = scene.add_camera("probe", 8, 8, 1.0, 0.01, 10)
+camera.set_pose(sapien.Pose([-1, 0, 0]))
 scene.update_render()
 camera.take_picture()
 print("VULKAN_OK")
 """
+ICD_DIRS = (Path("/usr/share/vulkan/icd.d"), Path("/etc/vulkan/icd.d"))
 _vulkan_checked = False
 
 
+def _vulkan_setup_key() -> str:
+    """Fingerprint of what decides whether rendering works: Vulkan variables, drivers, SAPIEN."""
+    from importlib.metadata import version
+
+    import sapien.core  # noqa: F401  (fills in VK_ICD_FILENAMES when unset, as it will for the envs)
+
+    parts = [f"{key}={os.environ[key]}" for key in sorted(os.environ) if key.startswith("VK_")]
+    for directory in ICD_DIRS:
+        for icd in sorted(directory.glob("*.json")):
+            parts.append(f"{icd}:{icd.stat().st_mtime_ns}")
+    parts.append(f"sapien={version('sapien')}")
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
 def check_vulkan() -> None:
-    """Render one tiny image in a child process; SAPIEN crashes the process outright without Vulkan."""
+    """Render one tiny image in a child process; SAPIEN crashes the process outright without Vulkan.
+
+    A success is remembered in the cache for the same drivers and Vulkan settings, since the probe
+    costs several seconds and every env actor would pay it.
+    """
     global _vulkan_checked
     if _vulkan_checked:
+        return
+    stamp = cache_root() / "vulkan-ok"
+    key = _vulkan_setup_key()
+    if stamp.is_file() and stamp.read_text() == key:
+        _vulkan_checked = True
         return
     result = subprocess.run([sys.executable, "-W", "ignore", "-c", _VULKAN_PROBE], capture_output=True,
                             text=True, timeout=300)
@@ -287,6 +316,10 @@ def check_vulkan() -> None:
         lines = [line for line in result.stderr.splitlines() if line.strip()]
         detail = lines[-1].strip() if lines else f"renderer probe exited with code {result.returncode}"
         raise EnvError(f"no usable Vulkan device for SAPIEN ({detail}); run {SETUP_COMMAND}")
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    partial = stamp.with_suffix(f".{os.getpid()}.partial")
+    partial.write_text(key)
+    os.replace(partial, stamp)
     _vulkan_checked = True
 
 

@@ -113,6 +113,19 @@ class ProcessedEnv(gym.Wrapper):
         raw, reward, terminated, truncated, info = self.env.step(action)
         return self._process(raw), reward, terminated, truncated, info
 
+    def observe(self) -> dict[str, np.ndarray]:
+        """Render and process the current simulator state, e.g. after ``set_state`` during replay."""
+        chain = []
+        layer = self.env
+        while isinstance(layer, gym.Wrapper):
+            chain.append(layer)
+            layer = layer.env
+        raw = layer.get_obs()
+        for wrapper in reversed(chain):
+            if isinstance(wrapper, gym.ObservationWrapper):
+                raw = wrapper.observation(raw)
+        return self._process(raw)
+
     def _process(self, raw: dict) -> dict[str, np.ndarray]:
         self.last_raw_obs = raw
         return self.processor(raw, self._rng)

@@ -1,0 +1,171 @@
+"""The real ManiSkill2 simulator on the CPU path: every soft-body task and the canary, plus bad input."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.envs import TASKS, EnvConfig, EnvError, cpu_path, make_env
+from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
+
+REPO = Path(__file__).resolve().parents[1]
+ACTION_DIMS = {"Fill-v0": 7, "Excavate-v0": 7, "Write-v0": 7, "Hang-v0": 8, "Pour-v0": 8, "Pinch-v0": 8,
+               "PickCube-v0": 8}
+NEAR = 0.004
+# At reset Pour's water sits inside the opaque-rendered bottle, so the check looks through it.
+OCCLUDERS = {"Pour-v0": ("bottle",)}
+
+
+@pytest.fixture(scope="session")
+def level_dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("levels")
+    return {
+        "Pinch-v0": str(write_synthetic_pinch_levels(root / "pinch", count=2)),
+        "Write-v0": str(write_synthetic_write_levels(root / "write", count=2)),
+    }
+
+
+def count_near(points: np.ndarray, targets: np.ndarray, radius: float = NEAR) -> int:
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(targets).query(points)
+    return int((distance < radius).sum())
+
+
+def object_points(env) -> np.ndarray:
+    """World positions of what the task manipulates: MPM particles, or PickCube's cube surface."""
+    base = env.unwrapped
+    if hasattr(base, "get_mpm_state"):
+        return base.get_mpm_state()["x"]
+    cube = base.obj.pose.p
+    offsets = np.stack(np.meshgrid(*[np.linspace(-0.02, 0.02, 9)] * 3), -1).reshape(-1, 3)
+    return cube + offsets
+
+
+def hide_actors(env, names) -> None:
+    for actor in env.unwrapped._scene.get_all_actors():
+        if actor.name in names:
+            for visual in actor.get_visual_bodies():
+                visual.set_visibility(0.0)
+
+
+def hide_objects(env) -> None:
+    base = env.unwrapped
+    if hasattr(base, "pcd"):
+        base.pcd.visual_body.set_rendered_point_count(0)
+    else:
+        for visual in base.obj.get_visual_bodies():
+            visual.set_visibility(0.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
+def test_task_makes_resets_steps_and_renders_its_objects(task, level_dirs):
+    config = EnvConfig(task=task, sim_device="cpu", obs_frame="world", level_dir=level_dirs.get(task))
+    env = make_env(config)
+    try:
+        obs, _ = env.reset(seed=3)
+        n = config.n_points * (2 if task == "Pinch-v0" else 1)
+        assert obs["xyz"].shape == (n, 3) and obs["rgb"].shape == (n, 3)
+        assert obs["state"].ndim == 1 and obs["state"].shape[0] > 0
+        assert all(value.dtype == np.float32 for value in obs.values())
+        assert np.isfinite(obs["state"]).all()
+        assert env.action_space.shape == (ACTION_DIMS[task],)
+
+        again, _ = env.reset(seed=3)
+        for key in ("xyz", "rgb", "state"):
+            np.testing.assert_array_equal(obs[key], again[key])
+        other, _ = env.reset(seed=4)
+        differs = [not np.array_equal(obs[key], other[key]) for key in ("state", "xyz")]
+        assert any(differs)
+
+        env.action_space.seed(0)
+        for _ in range(2):
+            obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            assert obs["xyz"].shape == (n, 3) and np.isfinite(reward)
+            assert "success" in info
+
+        env.reset(seed=3)
+        scene = slice(0, config.n_points)
+        if task in OCCLUDERS:
+            hide_actors(env, OCCLUDERS[task])
+        visible = count_near(env.observe()["xyz"][scene], object_points(env))
+        hide_objects(env)
+        hidden = count_near(env.observe()["xyz"][scene], object_points(env))
+        assert visible >= 10 and visible > 3 * hidden, (visible, hidden)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_default_config_processes_in_the_end_effector_frame():
+    from common.envs.observation import ObservationProcessor, quat_to_matrix
+
+    env = make_env(task="PickCube-v0", sim_device="cpu")
+    try:
+        assert env.config.obs_frame == "ee"
+        env.reset(seed=0)
+        raw = env.last_raw_obs
+        in_ee = env.processor(raw, np.random.default_rng(5))
+        in_world = ObservationProcessor(frame="world")(raw, np.random.default_rng(5))
+        tcp = raw["extra"]["tcp_pose"]
+        expected = (in_world["xyz"] - tcp[:3]) @ quat_to_matrix(tcp[3:])
+        np.testing.assert_allclose(in_ee["xyz"], expected, atol=1e-5)
+        np.testing.assert_allclose(in_ee["state"][21:24], 0.0, atol=1e-5)
+    finally:
+        env.close()
+
+
+def test_unknown_task_lists_the_valid_ids():
+    with pytest.raises(EnvError) as error:
+        EnvConfig(task="Fil-v0")
+    for task in TASKS:
+        assert task in str(error.value)
+
+
+def test_cuda_without_a_gpu_is_refused(monkeypatch):
+    monkeypatch.setattr(cpu_path, "cuda_available", lambda: False)
+    with pytest.raises(EnvError, match="no CUDA GPU"):
+        cpu_path.resolve_sim_device("cuda")
+    assert cpu_path.resolve_sim_device("auto") == "cpu"
+
+
+def test_missing_level_assets_give_the_download_command(tmp_path):
+    with pytest.raises(EnvError, match="download_asset pinch"):
+        make_env(task="Pinch-v0", sim_device="cpu", level_dir=str(tmp_path))
+
+
+def run_check(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "common.envs.check", *args], capture_output=True, text=True,
+                          cwd=REPO, env={**os.environ, **(env or {})}, timeout=600)
+
+
+def test_cli_unknown_task_is_one_line_and_exit_2():
+    result = run_check("--task", "Nope-v0")
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert result.stderr.strip().startswith("error: unknown task 'Nope-v0'")
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_cli_without_vulkan_names_the_setup_command():
+    result = run_check("--task", "PickCube-v0", env={"VK_ICD_FILENAMES": "/nonexistent/icd.json"})
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert "no usable Vulkan device" in result.stderr and "bash deploy/setup.sh" in result.stderr
+
+
+def test_native_patches_fix_the_cpu_interpolation_and_leave_the_install_alone(tmp_path):
+    import shutil
+
+    installed = cpu_path._installed_warp_dir() / "native"
+    shutil.copytree(installed, tmp_path / "native")
+    cpu_path._patch_native_sources(tmp_path / "native")
+    patched = (tmp_path / "native" / "dense_volume.h").read_text()
+    assert "c0 * (1 - frac_w) + c1 * frac_w;" in patched
+    assert "c1 * (1 - frac_w)" in (installed / "dense_volume.h").read_text()
+    assert "dense_volume_create_device" in (tmp_path / "native" / "warp.cpp").read_text().split(
+        "#endif // WP_DISABLE_CUDA")[-2]

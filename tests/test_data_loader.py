@@ -178,3 +178,13 @@ def test_corrupt_shard_surfaces_in_train_batch(dataset_dir: Path, tmp_path: Path
     with make_source(copy, max_resident_transitions=1000) as source:
         with pytest.raises(ShardError, match=victim.name):
             source.train_batch(BATCH, 0)
+
+
+def test_trainer_trains_on_shards(dataset_dir: Path) -> None:
+    trainer_module = pytest.importorskip("learner.trainer")
+    policy_module = pytest.importorskip("common.policy")
+    config = trainer_module.TrainerConfig(batch_size=BATCH, updates_per_round=3, validation_batch_size=16)
+    with make_source(dataset_dir) as source:
+        trainer = trainer_module.Trainer(config, policy_module.PolicyConfig(backbone="pointnet"), source)
+        stats = trainer.train_round()
+    assert stats.step == 3 and np.isfinite(stats.train_loss) and np.isfinite(stats.validation_loss)

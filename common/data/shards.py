@@ -41,7 +41,7 @@ DATASET_FORMAT = "gp2e-dataset"
 MANIFEST_NAME = "manifest.json"
 XYZ_TOLERANCE_M = 1e-3
 RGB_TOLERANCE = 1.0 / 255.0
-XYZ_GRID_M = 2.0**-11  # 0.49 mm: xyz stored as float16 is snapped to this grid (round-off <= 0.25 mm)
+XYZ_GRID_M = 2.0**-11  # 0.49 mm grid for float16 xyz: round-off <= 0.25 mm below 1 m, < 0.75 mm below 2 m
 GOAL_RGB = -1.0
 
 _SHARD_PATTERN = re.compile(r"shard-(\d{5})\.msgpack")
@@ -193,7 +193,7 @@ def _half_precision(name: str, array: np.ndarray) -> np.ndarray:
 
     xyz is first snapped to XYZ_GRID_M: below 1 m that is no coarser than float16 is at 0.5-1 m, and it
     stops float16 spending bits on sub-0.1 mm precision near the origin, which compress badly and which
-    a 1 mm tolerance cannot use (about 13% smaller shards).
+    a 1 mm tolerance cannot use (about 13% smaller xyz columns on scene-like clouds).
     """
     if name == "xyz":
         array = np.round(array * (1.0 / XYZ_GRID_M)) * XYZ_GRID_M
@@ -417,11 +417,10 @@ def _check_episode_arrays(
         raise ValueError(f"episode {episode_id}: rgb must lie in [0, 1] (or be -1 for goal points)")
     if not np.all(np.isfinite(actions)):
         raise ValueError(f"episode {episode_id}: actions contain NaN or inf")
+    if done is None:
+        done = np.arange(n_steps) == n_steps - 1
     flags = {}
     for name, values in (("success", success), ("done", done)):
-        if values is None:
-            values = np.zeros(n_steps, dtype=bool)
-            values[-1] = True
         values = np.asarray(values, dtype=bool)
         if values.shape != (n_steps,):
             raise ValueError(f"episode {episode_id}: {name} has shape {values.shape}, expected ({n_steps},)")
@@ -467,17 +466,17 @@ class DatasetWriter:
     def _load_existing(self) -> None:
         manifest_path = self.out_dir / MANIFEST_NAME
         if manifest_path.exists():
-            manifest = _read_manifest(manifest_path)
-            existing = DatasetMeta.from_dict(manifest["meta"])
-            if existing != self.meta:
-                changed = [k for k in existing.to_dict() if existing.to_dict()[k] != self.meta.to_dict()[k]]
+            existing = Dataset(self.out_dir, _read_manifest(manifest_path))
+            if existing.meta != self.meta:
+                old, new = existing.meta.to_dict(), self.meta.to_dict()
+                changed = [key for key in old if old[key] != new[key]]
                 raise ShardError(
                     f"{self.out_dir} already holds a dataset with other settings "
                     f"({', '.join(changed)} differ); use another output folder or delete it",
                     manifest_path,
                 )
-            self._shards = [ShardInfo.from_dict(s) for s in manifest["shards"]]
-            self._excluded = {int(e["episode_id"]): e["reason"] for e in manifest["excluded_episodes"]}
+            self._shards = list(existing.shards)
+            self._excluded = dict(existing.excluded)
             for shard in self._shards:
                 if not (self.out_dir / shard.file).is_file():
                     raise ShardError(

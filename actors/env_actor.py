@@ -1,0 +1,133 @@
+"""Evaluation workers: one simulator each, running episodes for a weights version with the policy mean.
+
+``EvalWorker`` is a plain class (usable in-process for tests and debugging); ``make_eval_actor``
+wraps it as a Ray actor with the resources a cluster needs to place it. Weights travel as one
+``ray.put`` per version, passed inside a list so Ray does not fetch them for a worker that already
+holds that version: a worker loads only versions newer than its own.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.config import from_dict
+from common.envs import EnvConfig, make_env
+from common.policy import PolicyConfig, build_policy
+
+
+@dataclass
+class PolicySpec:
+    """What a worker needs to rebuild the network that the weights belong to."""
+
+    policy_config: dict[str, Any]
+    state_dim: int
+    action_low: list[float]
+    action_high: list[float]
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool
+    steps: int
+    episode_return: float
+    wall_seconds: float
+    version: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """Weights in the form that crosses Ray cheapest (zero-copy numpy out of the object store)."""
+    return {name: tensor.detach().cpu().numpy() for name, tensor in state_dict.items()}
+
+
+class EvalWorker:
+    """Hosts one env; ``run_episode(version, [weights_ref], seed)`` plays one deterministic episode."""
+
+    def __init__(self, env_config: dict[str, Any], policy_spec: dict[str, Any], torch_threads: int = 1,
+                 max_episode_steps: int | None = None, hide_gpus: bool = False):
+        if hide_gpus:
+            os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        torch.set_num_threads(max(1, torch_threads))
+        self.env_config = from_dict(EnvConfig, env_config)
+        spec = PolicySpec(**policy_spec)
+        self.env = make_env(self.env_config)
+        self.max_episode_steps = max_episode_steps
+        self.policy = build_policy(from_dict(PolicyConfig, spec.policy_config), spec.state_dim,
+                                   spec.action_low, spec.action_high).eval()
+        self.version = -1
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def load_weights(self, version: int, weights: list[Any]) -> bool:
+        """Load ``weights[0]`` (an ObjectRef or a state dict) if ``version`` is newer than ours."""
+        if version <= self.version:
+            return False
+        state = weights[0]
+        if not isinstance(state, dict):
+            import ray
+
+            state = ray.get(state)
+        self.policy.load_state_dict({name: torch.as_tensor(np.array(value)) for name, value in state.items()})
+        self.version = version
+        return True
+
+    def run_episode(self, version: int, weights: list[Any], seed: int) -> dict[str, Any]:
+        self.load_weights(version, weights)
+        started = time.perf_counter()
+        obs, _ = self.env.reset(seed=seed)
+        total_reward, steps, success = 0.0, 0, False
+        limit = self.max_episode_steps
+        while True:
+            batch = {key: torch.from_numpy(value).unsqueeze(0) for key, value in obs.items()}
+            action = self.policy.act(batch)[0].numpy()
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total_reward += float(reward)
+            steps += 1
+            success = bool(info.get("success", False))
+            if terminated or truncated or (limit is not None and steps >= limit):
+                break
+        return EpisodeResult(seed=seed, success=success, steps=steps, episode_return=total_reward,
+                             wall_seconds=time.perf_counter() - started, version=self.version).to_dict()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+@dataclass
+class ActorResources:
+    """How the cluster places one env actor."""
+
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+    max_restarts: int = 3
+
+
+def make_eval_actor(env_config: dict[str, Any], policy_spec: dict[str, Any], resources: ActorResources,
+                    max_episode_steps: int | None = None):
+    """Start one EvalWorker as a Ray actor.
+
+    With ``num_gpus > 0`` Ray sets ``CUDA_VISIBLE_DEVICES`` to the actor's own GPU, which the
+    soft-body simulator needs (one GPU per process); actors simulating on the CPU with no GPU share
+    have every GPU hidden.
+    """
+    import ray
+
+    actor_class = ray.remote(EvalWorker)
+    return actor_class.options(
+        num_cpus=resources.num_cpus,
+        num_gpus=resources.num_gpus,
+        max_restarts=resources.max_restarts,
+        max_task_retries=0,
+    ).remote(env_config, policy_spec, torch_threads=max(1, int(resources.num_cpus)),
+             max_episode_steps=max_episode_steps,
+             hide_gpus=resources.num_gpus == 0 and env_config.get("sim_device") == "cpu")

@@ -1,0 +1,285 @@
+"""The asynchronous evaluator: weights versions in, success rates out, the learner never waits.
+
+A background thread keeps every env actor busy with one episode at a time, drawn from a queue of
+(version, seed) pairs; each version is evaluated on the same fixed seed list, so versions can be
+compared pair by pair. When an actor dies mid-episode its episode goes back to the front of the
+queue and runs again with the same seed on the restarted actor, so every evaluation holds every seed
+exactly once. Deaths are counted; past ``max_restarts`` deaths of one actor the evaluator fails
+with an error that says so, instead of retrying forever.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from actors.env_actor import ActorResources, make_eval_actor
+from evaluator.stats import wilson_interval
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class EvalConfig:
+    """The ``[eval]`` table."""
+
+    episodes: int = 10
+    eval_every: int = 1
+    num_actors: int = 2
+    actor_num_cpus: float = 1.0
+    actor_num_gpus: float = 0.0
+    max_actor_restarts: int = 3
+    seed_base: int = 100_000
+    max_episode_steps: int | None = None
+
+    def __post_init__(self):
+        for name in ("episodes", "eval_every", "num_actors"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.max_actor_restarts < 0:
+            raise ValueError(f"max_actor_restarts must be >= 0, got {self.max_actor_restarts}")
+
+    def seeds(self) -> list[int]:
+        return [self.seed_base + index for index in range(self.episodes)]
+
+
+class EvaluatorError(RuntimeError):
+    """Evaluation cannot go on (an env actor keeps dying)."""
+
+
+@dataclass
+class EvaluationSummary:
+    version: int
+    step: int
+    stage: int
+    successes: int
+    episodes: int
+    success_rate: float
+    ci_low: float
+    ci_high: float
+    wall_seconds: float
+    episodes_per_second: float
+    actor_deaths: int
+    results: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {key: getattr(self, key) for key in self.__dataclass_fields__}
+
+
+@dataclass
+class _Pending:
+    version: int
+    step: int
+    stage: int
+    weights_ref: Any
+    seeds: list[int]
+    submitted: float
+    results: dict[int, dict[str, Any]] = field(default_factory=dict)
+    deaths: int = 0
+
+
+class Evaluator:
+    """Owns the env actor pool and the eval history file (``eval.jsonl``)."""
+
+    def __init__(self, config: EvalConfig, env_config: dict[str, Any], policy_spec: dict[str, Any],
+                 history_path: str | Path | None = None, on_episode=None):
+        import ray
+
+        self._ray = ray
+        self.config = config
+        self.env_config = env_config
+        self.policy_spec = policy_spec
+        self.history_path = Path(history_path) if history_path else None
+        self.on_episode = on_episode
+        self.resources = ActorResources(config.actor_num_cpus, config.actor_num_gpus,
+                                        config.max_actor_restarts)
+        self.actors: list[Any] = []
+        self.deaths: list[int] = []
+        self._alive: list[bool] = []
+        self.total_deaths = 0
+        self._lock = threading.Lock()
+        self._work: collections.deque[tuple[int, int]] = collections.deque()
+        self._pending: dict[int, _Pending] = {}
+        self._finished: queue.Queue[EvaluationSummary] = queue.Queue()
+        self._failure: BaseException | None = None
+        self._stop = threading.Event()
+        self.grow(config.num_actors)
+        self._thread = threading.Thread(target=self._run, name="evaluator", daemon=True)
+        self._thread.start()
+
+    def grow(self, count: int) -> None:
+        """Add ``count`` env actors (e.g. after the cluster gained nodes)."""
+        with self._lock:
+            for _ in range(count):
+                self.actors.append(make_eval_actor(self.env_config, self.policy_spec, self.resources,
+                                                   self.config.max_episode_steps))
+                self.deaths.append(0)
+                self._alive.append(True)
+
+    def submit(self, version: int, step: int, stage: int, weights: dict[str, Any]) -> None:
+        """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list; returns at once."""
+        self._raise_failure()
+        reference = self._ray.put(weights)
+        with self._lock:
+            if version in self._pending:
+                raise ValueError(f"version {version} is already being evaluated")
+            seeds = self.config.seeds()
+            self._pending[version] = _Pending(version, step, stage, reference, seeds, time.perf_counter())
+            self._work.extend((version, seed) for seed in seeds)
+
+    def poll(self) -> list[EvaluationSummary]:
+        """Evaluations finished since the last call (never blocks)."""
+        self._raise_failure()
+        done = []
+        while True:
+            try:
+                done.append(self._finished.get_nowait())
+            except queue.Empty:
+                return done
+
+    def outstanding(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def wait(self, timeout: float | None = None) -> list[EvaluationSummary]:
+        """Block until every submitted evaluation finished (or ``timeout`` seconds passed)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        done = []
+        while self.outstanding() or not self._finished.empty():
+            done.extend(self.poll())
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        done.extend(self.poll())
+        return done
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+        for actor in self.actors:
+            self._ray.kill(actor, no_restart=True)
+        self.actors = []
+
+    def _raise_failure(self) -> None:
+        if self._failure is not None:
+            raise self._failure
+
+    def _run(self) -> None:
+        try:
+            self._schedule()
+        except EvaluatorError as exc:
+            self._failure = exc
+            logger.error("%s", self._failure)
+        except Exception as exc:
+            self._failure = EvaluatorError(f"evaluator failed: {exc}")
+            logger.error("%s", self._failure)
+
+    def _schedule(self) -> None:
+        in_flight: dict[Any, tuple[int, int, int]] = {}
+        busy: set[int] = set()
+        while not self._stop.is_set():
+            with self._lock:
+                for slot in range(len(self.actors)):
+                    if slot in busy or not self._work:
+                        continue
+                    version, seed = self._work.popleft()
+                    job = self._pending[version]
+                    call = self.actors[slot].run_episode.remote(version, [job.weights_ref], seed)
+                    in_flight[call] = (slot, version, seed)
+                    busy.add(slot)
+            if not in_flight:
+                time.sleep(0.05)
+                continue
+            ready, _ = self._ray.wait(list(in_flight), num_returns=1, timeout=0.2)
+            for call in ready:
+                slot, version, seed = in_flight.pop(call)
+                busy.discard(slot)
+                try:
+                    result = self._ray.get(call)
+                except self._ray.exceptions.RayActorError as exc:
+                    # The first failure after a success is a death; failures while Ray restarts the
+                    # actor (ActorUnavailableError) only put the episode back in the queue.
+                    if self._alive[slot]:
+                        self._alive[slot] = False
+                        self._record_death(slot, version, seed, exc)
+                    else:
+                        self._requeue(version, seed)
+                        time.sleep(0.2)
+                    continue
+                self._alive[slot] = True
+                self._record_result(version, seed, result)
+
+    def _requeue(self, version: int, seed: int) -> None:
+        with self._lock:
+            self._work.appendleft((version, seed))
+
+    def _record_death(self, slot: int, version: int, seed: int, error: Exception) -> None:
+        with self._lock:
+            self.deaths[slot] += 1
+            self.total_deaths += 1
+            self._pending[version].deaths += 1
+            self._work.appendleft((version, seed))
+            deaths = self.deaths[slot]
+        logger.warning("env actor %d died during seed %d of version %d (death %d of at most %d): %s",
+                       slot, seed, version, deaths, self.config.max_actor_restarts, type(error).__name__)
+        if deaths > self.config.max_actor_restarts:
+            raise EvaluatorError(
+                f"env actor {slot} died {deaths} times (limit max_actor_restarts="
+                f"{self.config.max_actor_restarts}); last error: {str(error).splitlines()[0]}"
+            )
+
+    def _record_result(self, version: int, seed: int, result: dict[str, Any]) -> None:
+        if self.on_episode is not None:
+            self.on_episode(result)
+        with self._lock:
+            job = self._pending[version]
+            job.results[seed] = result
+            if len(job.results) < len(job.seeds):
+                return
+            del self._pending[version]
+        summary = summarise(job)
+        self._append_history(summary)
+        self._finished.put(summary)
+
+    def _append_history(self, summary: EvaluationSummary) -> None:
+        if self.history_path is None:
+            return
+        with open(self.history_path, "a") as handle:
+            handle.write(json.dumps(summary.to_dict()) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+
+
+def summarise(job: _Pending) -> EvaluationSummary:
+    results = [job.results[seed] for seed in job.seeds]
+    successes = sum(bool(result["success"]) for result in results)
+    low, high = wilson_interval(successes, len(results))
+    wall = time.perf_counter() - job.submitted
+    return EvaluationSummary(
+        version=job.version, step=job.step, stage=job.stage, successes=successes, episodes=len(results),
+        success_rate=successes / len(results), ci_low=low, ci_high=high, wall_seconds=wall,
+        episodes_per_second=len(results) / wall if wall > 0 else 0.0, actor_deaths=job.deaths,
+        results=results,
+    )
+
+
+def read_history(path: str | Path) -> list[dict[str, Any]]:
+    """The eval records of a run, oldest first; a torn last line (crash mid-write) is ignored."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return records

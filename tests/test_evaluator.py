@@ -1,0 +1,85 @@
+"""The asynchronous evaluator on a real Ray cluster with real PickCube-v0 env actors."""
+
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from actors.env_actor import state_dict_to_numpy
+from common.config import to_dict
+from common.policy import PolicyConfig, build_policy
+from evaluator.service import EvalConfig, Evaluator, EvaluatorError, read_history
+
+PICKCUBE_STATE_DIM = 27  # qpos 9, qvel 9, base, tcp and goal positions 3 each
+ENV_CONFIG = {"task": "PickCube-v0", "sim_device": "cpu", "n_points": 64}
+
+
+def policy_spec_and_weights():
+    config = PolicyConfig(backbone="pointnet")
+    policy = build_policy(config, PICKCUBE_STATE_DIM, [-1.0] * 8, [1.0] * 8)
+    spec = {"policy_config": to_dict(config), "state_dim": PICKCUBE_STATE_DIM, "action_low": [-1.0] * 8,
+            "action_high": [1.0] * 8}
+    return spec, state_dict_to_numpy(policy.state_dict())
+
+
+def seeds_of(summary):
+    return sorted(result["seed"] for result in summary.results)
+
+
+@pytest.mark.slow
+def test_every_seed_once_per_version_and_history_written(ray_cluster, tmp_path):
+    spec, weights = policy_spec_and_weights()
+    config = EvalConfig(episodes=4, num_actors=2, max_episode_steps=3, seed_base=50)
+    evaluator = Evaluator(config, ENV_CONFIG, spec, history_path=tmp_path / "eval.jsonl")
+    try:
+        evaluator.submit(version=1, step=10, stage=1, weights=weights)
+        evaluator.submit(version=2, step=20, stage=1, weights=weights)
+        summaries = {summary.version: summary for summary in evaluator.wait(timeout=300)}
+    finally:
+        evaluator.close()
+    assert set(summaries) == {1, 2}
+    for summary in summaries.values():
+        assert seeds_of(summary) == [50, 51, 52, 53]
+        assert all(result["steps"] == 3 for result in summary.results)
+        assert 0.0 <= summary.ci_low <= summary.success_rate <= summary.ci_high <= 1.0
+    history = read_history(tmp_path / "eval.jsonl")
+    assert sorted(record["version"] for record in history) == [1, 2]
+    assert json.loads((tmp_path / "eval.jsonl").read_text().splitlines()[0])["episodes"] == 4
+
+
+def kill_an_actor_mid_evaluation(evaluator, ray):
+    """SIGKILL the process of one env actor while its episodes run."""
+    pid = ray.get(evaluator.actors[0].pid.remote())
+    time.sleep(1.0)
+    os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_killed_actor_is_restarted_and_its_seed_rerun(ray_cluster, tmp_path):
+    spec, weights = policy_spec_and_weights()
+    config = EvalConfig(episodes=6, num_actors=2, max_episode_steps=25, seed_base=7, max_actor_restarts=2)
+    evaluator = Evaluator(config, ENV_CONFIG, spec, history_path=tmp_path / "eval.jsonl")
+    try:
+        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        kill_an_actor_mid_evaluation(evaluator, ray_cluster)
+        (summary,) = evaluator.wait(timeout=600)
+    finally:
+        evaluator.close()
+    assert seeds_of(summary) == list(range(7, 13))
+    assert summary.actor_deaths >= 1 and evaluator.total_deaths >= 1
+
+
+@pytest.mark.slow
+def test_an_actor_that_keeps_dying_fails_the_evaluation_clearly(ray_cluster):
+    spec, weights = policy_spec_and_weights()
+    config = EvalConfig(episodes=4, num_actors=1, max_episode_steps=25, max_actor_restarts=0)
+    evaluator = Evaluator(config, ENV_CONFIG, spec)
+    try:
+        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        kill_an_actor_mid_evaluation(evaluator, ray_cluster)
+        with pytest.raises(EvaluatorError, match="died 1 times"):
+            evaluator.wait(timeout=300)
+    finally:
+        evaluator.close()

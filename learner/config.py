@@ -1,0 +1,144 @@
+"""The run configuration of ``python -m learner.main``: one dataclass per TOML table.
+
+Defaults are the CPU quickstart (canary task, scripted demos generated when absent, a budget that
+finishes on a 2-core machine in about half an hour); ``configs/`` holds the paper's presets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from common.config import ConfigError, apply_overrides, from_dict, load_toml
+from common.envs import TASKS, EnvConfig
+from common.policy import PolicyConfig
+from evaluator.service import EvalConfig
+from learner.controller import ControllerConfig
+from learner.trainer import TrainerConfig
+
+
+@dataclass
+class RunSection:
+    """The ``[run]`` table: where the run lives and how long it may train."""
+
+    name: str = "quickstart"
+    out_dir: str = "runs"
+    seed: int = 0
+    device: str = "auto"
+    max_steps: int = 1500
+    torch_threads: int = 0
+    max_pending_evals: int = 2
+    final_eval_timeout_s: float = 900.0
+
+    def __post_init__(self):
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be at least 1, got {self.max_steps}")
+        if self.max_pending_evals < 1:
+            raise ValueError(f"max_pending_evals must be at least 1, got {self.max_pending_evals}")
+
+
+@dataclass
+class DataSection:
+    """The ``[data]`` table: shards to train on, and how to make them when they are missing."""
+
+    shards: str = "data/PickCube-v0/shards"
+    demos: str = "data/PickCube-v0/demos/trajectory.h5"
+    generate_episodes: int = 20
+    workers: int = 2
+    val_fraction: float = 0.1
+    max_resident_transitions: int = 65536
+
+    def __post_init__(self):
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.generate_episodes < 0 or self.workers < 1:
+            raise ValueError("generate_episodes must be >= 0 and workers >= 1")
+
+
+@dataclass
+class RaySection:
+    """The ``[ray]`` table; RAY_ADDRESS or --address take precedence over ``address``."""
+
+    address: str | None = None
+    num_cpus: int | None = None
+
+
+@dataclass
+class MetricsSection:
+    """The ``[metrics]`` table: the learner's Prometheus endpoint (port 0 turns it off)."""
+
+    host: str = "127.0.0.1"
+    port: int = 0
+
+
+def _quickstart_env() -> EnvConfig:
+    return EnvConfig(task="PickCube-v0", n_points=256, sim_device="auto")
+
+
+def _quickstart_policy() -> PolicyConfig:
+    return from_dict(PolicyConfig, {"backbone": "gp2e"})
+
+
+def _quickstart_trainer() -> TrainerConfig:
+    return TrainerConfig(batch_size=32, updates_per_round=50, validation_batch_size=128)
+
+
+def _quickstart_controller() -> ControllerConfig:
+    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_two_max_steps=600)
+
+
+def _quickstart_eval() -> EvalConfig:
+    return EvalConfig(episodes=10, eval_every=2, num_actors=2, max_episode_steps=100)
+
+
+@dataclass
+class RunConfig:
+    run: RunSection = field(default_factory=RunSection)
+    env: EnvConfig = field(default_factory=_quickstart_env)
+    data: DataSection = field(default_factory=DataSection)
+    policy: PolicyConfig = field(default_factory=_quickstart_policy)
+    trainer: TrainerConfig = field(default_factory=_quickstart_trainer)
+    controller: ControllerConfig = field(default_factory=_quickstart_controller)
+    eval: EvalConfig = field(default_factory=_quickstart_eval)
+    ray: RaySection = field(default_factory=RaySection)
+    metrics: MetricsSection = field(default_factory=MetricsSection)
+
+
+def _merge(defaults: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(defaults)
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def load_run_config(path: str | None = None, overrides: list[str] | None = None) -> RunConfig:
+    """Quickstart defaults <- TOML file <- ``--set`` overrides, validated; errors name the key."""
+    data = load_toml(path) if path else {}
+    data = apply_overrides(data, overrides or [])
+    task = data.get("env", {}).get("task") if isinstance(data.get("env"), dict) else None
+    if task is not None and task not in TASKS:
+        raise ConfigError(f"env.task: unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+    return from_dict(RunConfig, _merge(dataclasses.asdict(RunConfig()), data))
+
+
+def describe_keys() -> str:
+    """Every config key with its default, for ``--help``."""
+    lines = []
+    for section, value in dataclasses.asdict(RunConfig()).items():
+        lines.extend(_describe(section, value))
+    return "\n".join(lines)
+
+
+def _describe(prefix: str, value: Any) -> list[str]:
+    if isinstance(value, dict) and value:
+        lines = []
+        for key, inner in value.items():
+            lines.extend(_describe(f"{prefix}.{key}", inner))
+        return lines
+    return [f"  {prefix} = {value!r}"]

@@ -1,0 +1,62 @@
+"""Training data for a run: open existing shards, or make them (generate demos, convert) when missing."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+from common.config import ConfigError
+from common.data.loader import LoaderConfig, ShardBatchSource
+from common.data.shards import open_dataset
+from common.envs import EnvConfig
+
+logger = logging.getLogger(__name__)
+
+
+def _run_step(description: str, command: list[str]) -> None:
+    logger.info("%s: %s", description, " ".join(command))
+    print(f"[learner] {description}", flush=True)
+    result = subprocess.run(command)
+    if result.returncode != 0:
+        raise RuntimeError(f"{description} failed (exit code {result.returncode}): {' '.join(command)}")
+
+
+def ensure_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: int, workers: int,
+                  ray_address: str | None) -> Path:
+    """Shards for ``env`` at ``shards``; converted from ``demos`` (generated first if allowed) if absent."""
+    shard_dir = Path(shards)
+    if (shard_dir / "manifest.json").is_file():
+        return shard_dir
+    demo_path = Path(demos)
+    address = ["--address", ray_address] if ray_address else []
+    if not demo_path.is_file():
+        if generate_episodes <= 0:
+            raise ConfigError(f"data.shards: {shard_dir} has no manifest.json and data.demos {demo_path} "
+                              "does not exist; convert demos first or set data.generate_episodes > 0")
+        _run_step(f"generating {generate_episodes} scripted {env.task} demos into {demo_path.parent}", [
+            sys.executable, "-m", "actors.generate", "--task", env.task, "--episodes", str(generate_episodes),
+            "--workers", str(workers), "--out", str(demo_path.parent), "--sim-device", env.sim_device,
+            *address])
+    _run_step(f"converting {demo_path} into shards at {shard_dir}", [
+        sys.executable, "-m", "actors.convert", "--demos", str(demo_path), "--out", str(shard_dir),
+        "--workers", str(workers), "--task", env.task, "--n-points", str(env.n_points),
+        "--frame", env.obs_frame, "--control-mode", env.control_mode, *address])
+    return shard_dir
+
+
+def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, val_fraction: float,
+                         max_resident_transitions: int) -> ShardBatchSource:
+    """The loader, after checking the shards were made for this env's task, mode, frame and points."""
+    meta = open_dataset(shard_dir).meta
+    expected = {"task": env.task, "control_mode": env.control_mode, "obs_frame": env.obs_frame,
+                "n_points": env.n_points}
+    for key, value in expected.items():
+        if getattr(meta, key) != value:
+            raise ConfigError(f"env.{key}: {value!r} does not match the shards "
+                              f"in {shard_dir} ({key} = {getattr(meta, key)!r}); convert demos for this "
+                              "setting or point data.shards elsewhere")
+    config = LoaderConfig(val_fraction=val_fraction, split_seed=seed,
+                          max_resident_transitions=max_resident_transitions)
+    return ShardBatchSource([shard_dir], seed=seed, config=config)

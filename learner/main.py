@@ -1,0 +1,315 @@
+"""``python -m learner.main``: train a GP2E / PointNet BC policy, evaluate as it trains, switch stages.
+
+The driver: it loads and validates the config, connects to Ray (or starts a local one), prepares the
+shards, starts the evaluator with its env actor pool, and runs the training loop. Every
+``eval.eval_every`` rounds it hands a weights version to the evaluator and carries on training; the
+controller reads finished evaluations and decides when stage two starts (reload the best checkpoint,
+batch x 0.8, updates per round x 0.9) and when the run stops. The run ends with the best checkpoint
+over both stages (``best.pt``) and ``summary.json`` in the run directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from common.cli import run_cli
+from common.config import ConfigError, from_dict
+from learner.config import RunConfig, describe_keys, load_run_config
+
+logger = logging.getLogger("learner")
+CONFIG_FILE = "config.json"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m learner.main",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__.split("\n\n")[0].split(": ", 1)[1] + "\n\n" + __doc__.split("\n\n")[1],
+        epilog="With no arguments it runs the CPU quickstart: PickCube-v0 (the canary task) with scripted\n"
+        "demos generated if absent, GP2E with two-stage fine-tuning, about 30 minutes on 2 cores.\n"
+        "Presets for the paper's methods and tasks are in configs/.\n\n"
+        "Config keys (TOML tables; set any of them with --set section.key=value):\n" + describe_keys(),
+    )
+    parser.add_argument("--config", help="TOML config file (unset keys keep the quickstart defaults)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set trainer.batch_size=64 (repeatable)")
+    parser.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue a crashed or stopped run from its last checkpoint and history")
+    parser.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    parser.add_argument("--run-dir", help="exact run directory (default: run.out_dir/run.name-TIMESTAMP)")
+    return parser.parse_args(argv)
+
+
+def _torch_device(requested: str) -> str:
+    import torch
+
+    if requested == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if requested == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("run.device: 'cuda' was asked for but torch sees no GPU; use cpu or auto")
+    return requested
+
+
+def connect_ray(address: str | None, num_cpus: int | None) -> None:
+    """Join the given cluster, else start a local one; Ray's token authentication stays on."""
+    import ray
+
+    if ray.is_initialized():
+        return
+    runtime_env = {"env_vars": {"GP2E_CACHE_DIR": os.environ["GP2E_CACHE_DIR"]}} \
+        if "GP2E_CACHE_DIR" in os.environ else None
+    if address:
+        ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=runtime_env)
+
+
+class Run:
+    """One training run: its directory, trainer, evaluator and controller, and the loop tying them."""
+
+    def __init__(self, config: RunConfig, run_dir: Path, resume: bool):
+        from actors.env_actor import state_dict_to_numpy
+        from common.config import to_dict
+        from evaluator.service import Evaluator
+        from learner.controller import Controller
+        from learner.data import open_training_source
+        from learner.trainer import Trainer
+
+        self.config = config
+        self.run_dir = run_dir
+        self.checkpoints = run_dir / "checkpoints"
+        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        self._to_numpy = state_dict_to_numpy
+        device = _torch_device(config.run.device)
+        self.source = open_training_source(config.env, Path(config.data.shards), config.run.seed,
+                                           config.data.val_fraction, config.data.max_resident_transitions)
+        latest = self.checkpoints / "latest.pt"
+        if resume and latest.is_file():
+            self.trainer = Trainer.load(latest, self.source, device)
+        else:
+            self.trainer = Trainer(config.trainer, config.policy, self.source, device, config.run.seed)
+        log_path = run_dir / "controller.jsonl"
+        self.controller = Controller.resume(config.controller, config.trainer.batch_size,
+                                            config.trainer.updates_per_round, log_path)
+        policy_spec = {"policy_config": to_dict(config.policy), "state_dim": self.source.state_dim,
+                       "action_low": [float(x) for x in self.source.action_low],
+                       "action_high": [float(x) for x in self.source.action_high]}
+        self.evaluator = Evaluator(config.eval, to_dict(config.env), policy_spec,
+                                   history_path=run_dir / "eval.jsonl")
+        self.state_path = run_dir / "state.json"
+        self.state = self._load_state() if resume else {"version": 0, "submitted": [], "skipped_evals": 0}
+        self._held: dict[int, Any] = {}
+
+    def _load_state(self) -> dict[str, Any]:
+        if self.state_path.is_file():
+            return json.loads(self.state_path.read_text())
+        return {"version": 0, "submitted": [], "skipped_evals": 0}
+
+    def _save_state(self) -> None:
+        partial = self.state_path.with_suffix(".json.partial")
+        partial.write_text(json.dumps(self.state, indent=1))
+        os.replace(partial, self.state_path)
+
+    def version_path(self, version: int) -> Path:
+        return self.checkpoints / f"v{version:04d}.pt"
+
+    def resubmit_unfinished(self) -> None:
+        """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones."""
+        from evaluator.service import read_history
+
+        finished = {record["version"]: record for record in read_history(self.run_dir / "eval.jsonl")}
+        observed = {record["result"]["version"] for record in self.controller.history}
+        for version in sorted(self.state["submitted"]):
+            if version in observed:
+                continue
+            if version in finished:
+                self._held[version] = finished[version]
+            elif self.version_path(version).is_file():
+                from learner.checkpoint import load_checkpoint
+
+                payload = load_checkpoint(self.version_path(version))
+                self.evaluator.submit(version, payload["step"], payload["stage"],
+                                      self._to_numpy(payload["model"]))
+                logger.info("resubmitted version %d for evaluation", version)
+
+    def submit_evaluation(self) -> None:
+        if self.evaluator.outstanding() >= self.config.run.max_pending_evals:
+            self.state["skipped_evals"] += 1
+            logger.info("evaluator busy (%d pending): skipping this version", self.evaluator.outstanding())
+            return
+        self.state["version"] += 1
+        version = self.state["version"]
+        self.trainer.save(self.version_path(version))
+        self.state["submitted"].append(version)
+        self._save_state()
+        self.evaluator.submit(version, self.trainer.step, self.trainer.stage,
+                              self._to_numpy(self.trainer.policy.state_dict()))
+
+    def observe_finished(self) -> None:
+        """Feed finished evaluations to the controller in version order and act on its decisions."""
+        from learner.controller import EvalResult
+
+        for summary in self.evaluator.poll():
+            self._held[summary.version] = summary.to_dict()
+        observed = {record["result"]["version"] for record in self.controller.history}
+        for version in sorted(self._held):
+            earlier = [v for v in self.state["submitted"] if v < version]
+            if any(v not in observed and v not in self._held for v in earlier):
+                break
+            record = self._held.pop(version)
+            result = EvalResult(version=version, step=record["step"], stage=record["stage"],
+                                successes=record["successes"], episodes=record["episodes"])
+            decision = self.controller.observe(result)
+            observed.add(version)
+            print(f"[learner] eval v{version} step {record['step']} stage {record['stage']}: success "
+                  f"{record['success_rate']:.2f} [{record['ci_low']:.2f}, {record['ci_high']:.2f}] -> "
+                  f"{decision.action}: {decision.reason}", flush=True)
+            if decision.action == "switch_to_stage_two":
+                self.switch_to_stage_two(decision)
+        self.prune_checkpoints()
+
+    def switch_to_stage_two(self, decision) -> None:
+        best = self.version_path(decision.reload_version)
+        self.trainer.load_weights(best, optimizer=not decision.reset_optimizer)
+        self.trainer.set_stage(2, decision.batch_size, decision.updates_per_round, decision.reset_optimizer)
+        print(f"[learner] stage two from v{decision.reload_version}: batch {decision.batch_size}, "
+              f"updates/round {decision.updates_per_round}", flush=True)
+
+    def prune_checkpoints(self) -> None:
+        """Keep the best version, the versions still to be observed, and nothing else."""
+        best = self.controller.best.version if self.controller.best else None
+        observed = {record["result"]["version"] for record in self.controller.history}
+        for version in self.state["submitted"]:
+            if version != best and version in observed:
+                self.version_path(version).unlink(missing_ok=True)
+
+    def append_round(self, stats) -> None:
+        with open(self.run_dir / "train.jsonl", "a") as handle:
+            handle.write(json.dumps(dataclasses.asdict(stats)) + "\n")
+
+    def train(self) -> None:
+        config = self.config
+        while not self.controller.stopped and self.trainer.step < config.run.max_steps:
+            stats = self.trainer.train_round()
+            self.append_round(stats)
+            val = f"{stats.validation_loss:.4f}" if stats.validation_loss is not None else "n/a"
+            print(f"[learner] step {stats.step} stage {stats.stage}: train loss {stats.train_loss:.4f}, "
+                  f"val loss {val}, {stats.samples_per_second:.0f} samples/s", flush=True)
+            self.state["rounds"] = self.state.get("rounds", 0) + 1
+            if self.state["rounds"] % config.eval.eval_every == 0:
+                self.submit_evaluation()
+            self.trainer.save(self.checkpoints / "latest.pt")
+            self._save_state()
+            self.observe_finished()
+        print("[learner] training finished; waiting for the last evaluations", flush=True)
+        deadline = time.monotonic() + config.run.final_eval_timeout_s
+        while self.evaluator.outstanding() and time.monotonic() < deadline:
+            time.sleep(0.5)
+            self.observe_finished()
+        self.observe_finished()
+
+    def finish(self, started: float) -> dict[str, Any]:
+        best = self.controller.best
+        best_path = None
+        if best is not None and self.version_path(best.version).is_file():
+            best_path = self.run_dir / "best.pt"
+            shutil.copyfile(self.version_path(best.version), best_path)
+        history = self.controller.history
+        switch = next((r for r in history if r["decision"]["action"] == "switch_to_stage_two"), None)
+        summary = {
+            "task": self.config.env.task,
+            "backbone": self.config.policy.backbone,
+            "steps": self.trainer.step,
+            "final_stage": self.trainer.stage,
+            "stopped_by_controller": self.controller.stopped,
+            "best": dataclasses.asdict(best) if best else None,
+            "best_success_rate": best.success_rate if best else None,
+            "best_checkpoint": str(best_path.relative_to(self.run_dir)) if best_path else None,
+            "stage_switch": {"at_version": switch["result"]["version"], "at_step": switch["result"]["step"],
+                             "reason": switch["decision"]["reason"]} if switch else None,
+            "evaluations": len(history),
+            "skipped_evaluations": self.state["skipped_evals"],
+            "actor_deaths": self.evaluator.total_deaths,
+            "loader_wait_seconds": getattr(self.source, "wait_seconds", None),
+            "wall_seconds": time.perf_counter() - started,
+        }
+        partial = self.run_dir / "summary.json.partial"
+        partial.write_text(json.dumps(summary, indent=1))
+        os.replace(partial, self.run_dir / "summary.json")
+        return summary
+
+    def close(self) -> None:
+        self.evaluator.close()
+        close = getattr(self.source, "close", None)
+        if close:
+            close()
+
+
+def new_run_dir(config: RunConfig, explicit: str | None) -> Path:
+    if explicit:
+        path = Path(explicit)
+        if path.exists() and any(path.iterdir()):
+            raise ConfigError(f"--run-dir {path} already holds a run; use --resume {path} to continue it")
+        return path
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path(config.run.out_dir) / f"{config.run.name}-{stamp}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.resume:
+        run_dir = Path(args.resume)
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise ConfigError(f"--resume {run_dir}: no {CONFIG_FILE} there; is this a run directory?")
+        config = from_dict(RunConfig, json.loads((run_dir / CONFIG_FILE).read_text()))
+    else:
+        config = load_run_config(args.config, args.overrides)
+        run_dir = new_run_dir(config, args.run_dir)
+    address = args.address or os.environ.get("RAY_ADDRESS") or config.ray.address
+    if config.run.torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(config.run.torch_threads)
+    from learner.data import ensure_shards
+
+    ensure_shards(config.env, config.data.shards, config.data.demos, config.data.generate_episodes,
+                  config.data.workers, address)
+    connect_ray(address, config.ray.num_cpus)
+    started = time.perf_counter()
+    created = not run_dir.exists()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        if not args.resume:
+            (run_dir / CONFIG_FILE).write_text(json.dumps(dataclasses.asdict(config), indent=1))
+        run = Run(config, run_dir, resume=bool(args.resume))
+    except ConfigError:
+        if created:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    print(f"[learner] run directory: {run_dir}", flush=True)
+    try:
+        if args.resume:
+            run.resubmit_unfinished()
+        run.train()
+        summary = run.finish(started)
+    finally:
+        run.close()
+    best = summary["best_success_rate"]
+    best_text = "n/a" if best is None else f"{best:.2f}"
+    print(f"[learner] done in {summary['wall_seconds']:.0f} s: best success {best_text} "
+          f"({summary['best_checkpoint']}); {run_dir}/summary.json", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -86,7 +86,7 @@ def test_gp2e_fusion_width(fusion, channels):
     assert model.query.in_features == channels and model.value.in_features == channels
     assert model.key.in_features == 512
     batch = make_batch(2, 20)
-    assert model(batch["xyz"], batch["rgb"]).shape == (2, 64 + 512)
+    assert model(batch["xyz"], batch["rgb"]).shape == (2, model.config.value_dim + 512)
 
 
 @pytest.mark.parametrize(

@@ -18,13 +18,13 @@ class GP2EConfig:
     # d_k of Eq. 4: width of the learned query/key projections (summed over heads).
     key_dim: int = 32
     # Width of the value projection of C, i.e. of G (summed over heads).
-    value_dim: int = 64
+    value_dim: int = 48
     num_heads: int = 1
     # B of Eq. 4: "fourier" folds a learned Fourier series of the points' offset into Q and K (no N x N
     # tensor); "mlp" runs a tiny MLP on every pairwise offset (exact but N^2 work and memory per chunk);
     # "none" drops B.
     position_bias: Literal["fourier", "mlp", "none"] = "fourier"
-    fourier_frequencies: int = 16
+    fourier_frequencies: int = 8
     # Initial frequency spread in radians per metre; 10 means wavelengths of roughly half a metre.
     fourier_init_scale: float = 10.0
     mlp_hidden: int = 16

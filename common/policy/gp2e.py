@@ -32,12 +32,13 @@ The paper leaves several things open. The readings implemented here, and why:
      ever built: the fused attention kernel runs without a mask in O(N d) memory, and B costs 2M
      columns of the QK^T product. It is translation invariant and smooth, like a relative-position
      table, and any N works.
-   - ``"mlp"``: b_h(d) = W2 ReLU(W1 d + b1) + b2, exact for any function class an MLP covers, but it
-     needs the B x H x N x N bias as a float ``attn_mask`` (1.47 GB per fp32 map at N = 1200, batch
-     256). It is computed per chunk of ``query_chunk`` queries (the first layer is factorised as
-     W1 x_i - W1 x_j, so only the ReLU and W2 run on pairs) and recomputed in the backward pass, so
-     the live working set is query_chunk x N x mlp_hidden per sample. Measured on 2 CPU cores it is
-     several times slower than ``"fourier"``; it is there to check that the factorised form is enough.
+   - ``"mlp"``: b_h(d) = W2 ReLU(W1 d + b1) + b2, a function of the offset with no low-rank
+     constraint, but it needs the B x H x N x N bias as a float ``attn_mask`` (1.47 GB per fp32
+     map at N = 1200, batch 256). It is computed per chunk of ``query_chunk`` queries (the first
+     layer is factorised as W1 x_i - W1 x_j, so only the ReLU and W2 run on pairs) and recomputed in
+     the backward pass, so the live working set is query_chunk x N x mlp_hidden per sample. A
+     training step is about 10x slower than with ``"fourier"`` (single-thread CPU, batch 16,
+     N = 1200: 3.3 s against 0.34 s); it is there to check whether the factorised form is enough.
    - ``"none"``: no bias (the ablation).
 6. Eq. 3 writes pi(s) = max(concat(G, P4)). The max is over points and per channel, so it equals
    concat(max G, max P4) and the concatenation is never materialised. The state vector and the
@@ -45,10 +46,14 @@ The paper leaves several things open. The readings implemented here, and why:
 7. Any point count N: nothing is sized by N (the compiled variant's Linear(1200, 3600) over the point
    axis fixed N at 1200). Goal points (rgb = -1) go through like any other point.
 
-q, k and v are zero-padded to one head width when their widths differ, because the fused CPU attention
-kernel only takes equal widths and otherwise falls back to a much slower unfused path; zero columns
-change neither the logits nor the kept outputs. The defaults (d_k 32 + 2 x 16 Fourier columns = 64 =
-value width) need no padding.
+Widths (the paper gives none). d_k = 32 with M = 8 frequencies, so queries and keys are 32 + 16 = 48
+columns wide, and G is 48 wide, like the queries: the fused CPU kernel only takes q, k and v of one
+width (otherwise it falls back to an unfused path about 5x slower), so other settings are zero-padded to
+one width, which changes neither the logits nor the kept outputs but costs the padded FLOPs. The
+attention's cost is N^2 times that width; measured as single-thread CPU time per training step (batch
+64, N = 1200) against PointNet's 0.54 s, the GP2E step was 3.1x at width 64 (d_k 32, M 16, G 64),
+2.4x at the default 48 and 2.2x at 32 (d_k 16, M 8, G 32). 48 keeps a 32-wide content match and the
+issue's target of at most 3x PointNet's step on two busy CPU cores.
 """
 
 from __future__ import annotations

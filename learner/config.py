@@ -29,7 +29,6 @@ class RunSection:
     max_steps: int = 1500
     torch_threads: int = 0
     max_pending_evals: int = 2
-    final_eval_timeout_s: float = 900.0
 
     def __post_init__(self):
         if self.device not in ("auto", "cpu", "cuda"):
@@ -87,7 +86,8 @@ def _quickstart_trainer() -> TrainerConfig:
 
 
 def _quickstart_controller() -> ControllerConfig:
-    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_two_max_steps=600)
+    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_one_max_steps=900,
+                            stage_two_max_steps=600)
 
 
 def _quickstart_eval() -> EvalConfig:

@@ -122,6 +122,23 @@ class Run:
     def version_path(self, version: int) -> Path:
         return self.checkpoints / f"v{version:04d}.pt"
 
+    def drop_rounds_after_checkpoint(self) -> None:
+        """Rounds logged after the last checkpoint are trained again on resume: drop their records."""
+        path = self.run_dir / "train.jsonl"
+        if not path.is_file():
+            return
+        kept = []
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            if record["step"] <= self.trainer.step:
+                kept.append(line)
+        partial = path.with_suffix(".jsonl.partial")
+        partial.write_text("".join(f"{line}\n" for line in kept))
+        os.replace(partial, path)
+
     def resubmit_unfinished(self) -> None:
         """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones."""
         from evaluator.service import read_history
@@ -141,8 +158,9 @@ class Run:
                                       self._to_numpy(payload["model"]))
                 logger.info("resubmitted version %d for evaluation", version)
 
-    def submit_evaluation(self) -> None:
-        if self.evaluator.outstanding() >= self.config.run.max_pending_evals:
+    def submit_evaluation(self, force: bool = False) -> None:
+        """Hand the current weights to the evaluator; skipped (and counted) while it is backed up."""
+        if not force and self.evaluator.outstanding() >= self.config.run.max_pending_evals:
             self.state["skipped_evals"] += 1
             logger.info("evaluator busy (%d pending): skipping this version", self.evaluator.outstanding())
             return
@@ -150,6 +168,7 @@ class Run:
         version = self.state["version"]
         self.trainer.save(self.version_path(version))
         self.state["submitted"].append(version)
+        self.state["last_submitted_step"] = self.trainer.step
         self._save_state()
         self.evaluator.submit(version, self.trainer.step, self.trainer.stage,
                               self._to_numpy(self.trainer.policy.state_dict()))
@@ -181,6 +200,9 @@ class Run:
         best = self.version_path(decision.reload_version)
         self.trainer.load_weights(best, optimizer=not decision.reset_optimizer)
         self.trainer.set_stage(2, decision.batch_size, decision.updates_per_round, decision.reset_optimizer)
+        self.state["stage_two_start"] = self.trainer.step
+        self.trainer.save(self.checkpoints / "latest.pt")
+        self._save_state()
         print(f"[learner] stage two from v{decision.reload_version}: batch {decision.batch_size}, "
               f"updates/round {decision.updates_per_round}", flush=True)
 
@@ -196,24 +218,41 @@ class Run:
         with open(self.run_dir / "train.jsonl", "a") as handle:
             handle.write(json.dumps(dataclasses.asdict(stats)) + "\n")
 
+    def budget_reached(self) -> bool:
+        """The current stage has used its steps (run.max_steps caps both stages together)."""
+        step, limits = self.trainer.step, self.config.controller
+        if step >= self.config.run.max_steps:
+            return True
+        if self.trainer.stage == 1:
+            return limits.stage_one_max_steps is not None and step >= limits.stage_one_max_steps
+        start = self.state.get("stage_two_start", step)
+        return limits.stage_two_max_steps is not None and step >= start + limits.stage_two_max_steps
+
     def train(self) -> None:
-        config = self.config
-        while not self.controller.stopped and self.trainer.step < config.run.max_steps:
+        """Train until the controller stops the run or the budget is used and every evaluation is in.
+
+        At a stage's budget the learner waits for the outstanding evaluations: the controller may
+        still switch to stage two on them, and then training goes on.
+        """
+        while not self.controller.stopped:
+            if self.budget_reached():
+                if self.state.get("last_submitted_step") != self.trainer.step:
+                    self.submit_evaluation(force=True)
+                if not self.evaluator.outstanding():
+                    break
+                time.sleep(0.5)
+                self.observe_finished()
+                continue
             stats = self.trainer.train_round()
             self.append_round(stats)
             val = f"{stats.validation_loss:.4f}" if stats.validation_loss is not None else "n/a"
             print(f"[learner] step {stats.step} stage {stats.stage}: train loss {stats.train_loss:.4f}, "
                   f"val loss {val}, {stats.samples_per_second:.0f} samples/s", flush=True)
             self.state["rounds"] = self.state.get("rounds", 0) + 1
-            if self.state["rounds"] % config.eval.eval_every == 0:
+            if self.state["rounds"] % self.config.eval.eval_every == 0:
                 self.submit_evaluation()
             self.trainer.save(self.checkpoints / "latest.pt")
             self._save_state()
-            self.observe_finished()
-        print("[learner] training finished; waiting for the last evaluations", flush=True)
-        deadline = time.monotonic() + config.run.final_eval_timeout_s
-        while self.evaluator.outstanding() and time.monotonic() < deadline:
-            time.sleep(0.5)
             self.observe_finished()
         self.observe_finished()
 
@@ -299,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[learner] run directory: {run_dir}", flush=True)
     try:
         if args.resume:
+            run.drop_rounds_after_checkpoint()
             run.resubmit_unfinished()
         run.train()
         summary = run.finish(started)

@@ -1,0 +1,106 @@
+"""``python -m learner.main`` as a user runs it: real Ray, real env actors, real shards, real checkpoints."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL_RUN = [
+    "--set", "run.torch_threads=1", "--set", "trainer.updates_per_round=10", "--set", "trainer.batch_size=16",
+    "--set", "eval.episodes=3", "--set", "eval.max_episode_steps=8", "--set", "eval.eval_every=1",
+    "--set", "eval.num_actors=2", "--set", "env.sim_device=cpu",
+]
+
+
+def learner(*args, timeout=900, **kwargs):
+    return subprocess.run([sys.executable, "-m", "learner.main", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, **kwargs)
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+@pytest.mark.parametrize("override, key", [
+    ("trainer.bogus=1", "trainer.bogus"),
+    ("env.task=Fly-v0", "env.task"),
+    ("trainer.batch_size=many", "trainer.batch_size"),
+    ("eval.episodes=0", "episodes"),
+])
+def test_bad_config_is_one_line_exit_2_and_leaves_no_run_dir(tmp_path, override, key):
+    result = learner("--set", f"run.out_dir={tmp_path / 'runs'}", "--set", override, timeout=120)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    message = result.stderr.strip()
+    assert len(message.splitlines()) == 1 and message.startswith("error: ") and key in message
+    assert not (tmp_path / "runs").exists()
+
+
+def test_help_explains_every_config_key():
+    result = learner("--help", timeout=120)
+    assert result.returncode == 0
+    for key in ("run.max_steps", "trainer.batch_size", "controller.patience", "eval.num_actors",
+                "env.task", "data.shards", "policy.backbone", "--resume", "--set", "--address"):
+        assert key in result.stdout
+
+
+@pytest.mark.slow
+def test_end_to_end_with_a_forced_stage_switch(canary_shards, tmp_path):
+    run_dir = tmp_path / "run"
+    result = learner("--run-dir", str(run_dir), "--set", f"data.shards={canary_shards}", *SMALL_RUN,
+                     "--set", "controller.force_switch_at_eval=2",
+                     "--set", "controller.stage_one_max_steps=30",
+                     "--set", "controller.stage_two_max_steps=20", "--set", "run.max_steps=200")
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final_stage"] == 2 and summary["stage_switch"]["at_version"] == 2
+    assert summary["stopped_by_controller"]
+    evaluations = read_jsonl(run_dir / "eval.jsonl")
+    assert {record["stage"] for record in evaluations} == {1, 2}
+    for record in evaluations:
+        assert sorted(r["seed"] for r in record["results"]) == [100_000, 100_001, 100_002]
+    decisions = [record["decision"]["action"] for record in read_jsonl(run_dir / "controller.jsonl")]
+    assert decisions.count("switch_to_stage_two") == 1 and decisions[-1] == "stop"
+    best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
+    assert best["step"] == summary["best"]["step"]
+    steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    assert steps == sorted(steps) and max(steps) >= 30
+
+
+@pytest.mark.slow
+def test_killed_driver_resumes_without_gaps(canary_shards, tmp_path):
+    run_dir = tmp_path / "run"
+    args = ["--run-dir", str(run_dir), "--set", f"data.shards={canary_shards}", *SMALL_RUN,
+            "--set", "run.max_steps=80", "--set", "controller.patience=100",
+            "--set", "controller.min_evals=100"]
+    process = subprocess.Popen([sys.executable, "-m", "learner.main", *args], cwd=REPO,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline:
+            log = run_dir / "train.jsonl"
+            if log.is_file() and len(log.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("the run never logged three rounds")
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    steps_before = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    assert max(steps_before) < 80
+
+    result = learner("--resume", str(run_dir))
+    assert result.returncode == 0, result.stderr[-3000:]
+    steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    assert steps == list(range(10, 81, 10))
+    versions = [record["result"]["version"] for record in read_jsonl(run_dir / "controller.jsonl")]
+    assert versions == sorted(set(versions)) and versions[0] == 1
+    assert json.loads((run_dir / "summary.json").read_text())["steps"] == 80

@@ -11,6 +11,11 @@ and AV at the widths the kernel really runs (after zero-padding) + softmax (5 pe
 is counted as 3 x forward (backward = 2 x forward) plus 12 FLOPs per parameter for Adam. The fused
 attention backward recomputes QK^T, so the true work is a little higher than counted.
 
+Timing: each backbone runs ``--rounds`` times, alternating with the other, and the fastest of its timed
+steps counts (the median is printed beside it): on a machine shared with other jobs the fastest step is
+the best estimate of the step itself. ``cpu s`` is the process CPU time of that step; with one thread it
+is the steadiest number on a busy machine.
+
 Memory: on CPU each backbone runs in its own process and reports that process's peak resident set
 (getrusage ru_maxrss) and its rise during the timed steps (activations, gradients, optimizer state);
 on CUDA it reports torch.cuda.max_memory_allocated.
@@ -109,6 +114,8 @@ def max_rss_bytes() -> int:
 def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """Time ``spec['repeats']`` training steps of one backbone on a fixed synthetic batch."""
     device = torch.device(spec["device"])
+    if spec["threads"]:
+        torch.set_num_threads(spec["threads"])
     policy_config = PolicyConfig(backbone=spec["backbone"], gp2e=GP2EConfig(**spec["gp2e"]))
     batch_size, points = spec["batch"], spec["points"]
     rng = np.random.default_rng(0)
@@ -131,20 +138,28 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     rss_before = max_rss_bytes()
-    times = []
+    wall, cpu = [], []
     for index in range(spec["warmup"] + spec["repeats"]):
         synchronize(device)
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         trainer.update(batch)
         synchronize(device)
         if index >= spec["warmup"]:
-            times.append(time.perf_counter() - start)
+            wall.append(time.perf_counter() - start)
+            cpu.append(time.process_time() - start_cpu)
     if device.type == "cuda":
         memory = {"peak_bytes": torch.cuda.max_memory_allocated(device), "kind": "cuda max_memory_allocated"}
     else:
         memory = {"peak_bytes": max_rss_bytes(), "rise_bytes": max_rss_bytes() - rss_before, "kind": "maxrss"}
     parameters = sum(p.numel() for p in trainer.policy.parameters())
-    return {"step_seconds": statistics.median(times), "matmul_peak": peak, "parameters": parameters, **memory}
+    return {
+        "step_seconds": min(wall),
+        "median_step_seconds": statistics.median(wall),
+        "cpu_seconds": min(cpu),
+        "matmul_peak": peak,
+        "parameters": parameters,
+        **memory,
+    }
 
 
 def measure(spec: dict[str, Any]) -> dict[str, Any]:
@@ -171,7 +186,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="batch 32, small matmul, few steps")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--points", type=int, default=1200)
-    parser.add_argument("--repeats", type=int, default=3, help="timed steps per run (the median counts)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed steps per run (the fastest counts)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument(
         "--rounds",
         type=int,
@@ -203,23 +219,25 @@ def main() -> None:
         "amp": args.amp,
         "compile": args.compile,
         "keep_host_memory": not args.no_keep_host_memory,
+        "threads": args.threads,
         "gp2e": json.loads(args.gp2e),
     }
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    runs = [measure({**base, "backbone": name}) for _ in range(args.rounds) for name in ("pointnet", "gp2e")]
+    rounds = 1 if args.quick else args.rounds
+    runs = [measure({**base, "backbone": name}) for _ in range(rounds) for name in ("pointnet", "gp2e")]
     peak = max(r["matmul_peak"] for r in runs)
     results = [
         min((r for r in runs if r["backbone"] == name), key=lambda r: r["step_seconds"])
         for name in ("pointnet", "gp2e")
     ]
 
-    threads = torch.get_num_threads()
+    threads = args.threads or torch.get_num_threads()
     print(f"device {args.device}, {threads} threads, torch {torch.__version__}, N = {args.points}")
     print(f"load average before the run (other processes compete for the cores): {load}")
     print(f"matmul peak (fp32 {base['matmul_size']}^3, best over all runs): {peak / 1e9:.1f} GFLOP/s")
     print(
         f"{'backbone':<9} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'GFLOP/step':>11} "
-        f"{'GFLOP/s':>8} {'of peak':>8} {'peak mem':>9} {'step rise':>9}"
+        f"{'GFLOP/s':>8} {'of peak':>8} {'median ms':>9} {'cpu s':>6} {'peak mem':>9} {'step rise':>9}"
     )
     for r in results:
         config = PolicyConfig(backbone=r["backbone"], gp2e=GP2EConfig(**r["gp2e"]))
@@ -231,7 +249,8 @@ def main() -> None:
             f"{r['backbone']:<9} {r['batch']:>5} {1e3 * r['step_seconds']:>9.1f} "
             f"{r['batch'] / r['step_seconds']:>10.1f} {r['step_flops'] / 1e9:>11.1f} "
             f"{r['achieved'] / 1e9:>8.1f} "
-            f"{r['achieved'] / peak:>8.2f} {r['peak_bytes'] / 2**30:>5.2f} GiB {rise:>9}"
+            f"{r['achieved'] / peak:>8.2f} {1e3 * r['median_step_seconds']:>9.1f} {r['cpu_seconds']:>6.2f} "
+            f"{r['peak_bytes'] / 2**30:>5.2f} GiB {rise:>9}"
         )
         shares = ", ".join(f"{k} {v / sum(forward.values()):.0%}" for k, v in forward.items())
         print(f"    forward FLOPs: {shares}")

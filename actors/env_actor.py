@@ -53,7 +53,7 @@ class EvalWorker:
     """Hosts one env; ``run_episode(version, [weights_ref], seed)`` plays one deterministic episode."""
 
     def __init__(self, env_config: dict[str, Any], policy_spec: dict[str, Any], torch_threads: int = 1,
-                 max_episode_steps: int | None = None, hide_gpus: bool = False):
+                 max_episode_steps: int | None = None, hide_gpus: bool = False, export_metrics: bool = False):
         if hide_gpus:
             os.environ["CUDA_VISIBLE_DEVICES"] = ""
         torch.set_num_threads(max(1, torch_threads))
@@ -64,6 +64,11 @@ class EvalWorker:
         self.policy = build_policy(from_dict(PolicyConfig, spec.policy_config), spec.state_dim,
                                    spec.action_low, spec.action_high).eval()
         self.version = -1
+        self.metrics = None
+        if export_metrics:
+            from common.metrics import ActorMetrics
+
+            self.metrics = ActorMetrics(self.env_config.task)
 
     def pid(self) -> int:
         return os.getpid()
@@ -96,8 +101,11 @@ class EvalWorker:
             success = bool(info.get("success", False))
             if terminated or truncated or (limit is not None and steps >= limit):
                 break
+        wall_seconds = time.perf_counter() - started
+        if self.metrics is not None:
+            self.metrics.episode_done(wall_seconds)
         return EpisodeResult(seed=seed, success=success, steps=steps, episode_return=total_reward,
-                             wall_seconds=time.perf_counter() - started, version=self.version).to_dict()
+                             wall_seconds=wall_seconds, version=self.version).to_dict()
 
     def close(self) -> None:
         self.env.close()
@@ -130,4 +138,5 @@ def make_eval_actor(env_config: dict[str, Any], policy_spec: dict[str, Any], res
         max_task_retries=0,
     ).remote(env_config, policy_spec, torch_threads=max(1, int(resources.num_cpus)),
              max_episode_steps=max_episode_steps,
-             hide_gpus=resources.num_gpus == 0 and env_config.get("sim_device") == "cpu")
+             hide_gpus=resources.num_gpus == 0 and env_config.get("sim_device") == "cpu",
+             export_metrics=True)

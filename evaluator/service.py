@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from actors.env_actor import ActorResources, make_eval_actor
+from common import metrics
 from evaluator.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
@@ -90,7 +91,7 @@ class Evaluator:
     """Owns the env actor pool and the eval history file (``eval.jsonl``)."""
 
     def __init__(self, config: EvalConfig, env_config: dict[str, Any], policy_spec: dict[str, Any],
-                 history_path: str | Path | None = None, on_episode=None):
+                 history_path: str | Path | None = None):
         import ray
 
         self._ray = ray
@@ -98,7 +99,6 @@ class Evaluator:
         self.env_config = env_config
         self.policy_spec = policy_spec
         self.history_path = Path(history_path) if history_path else None
-        self.on_episode = on_episode
         self.resources = ActorResources(config.actor_num_cpus, config.actor_num_gpus,
                                         config.max_actor_restarts)
         self.actors: list[Any] = []
@@ -225,6 +225,7 @@ class Evaluator:
         with self._lock:
             self.deaths[slot] += 1
             self.total_deaths += 1
+            metrics.ACTOR_RESTARTS.inc()
             self._pending[version].deaths += 1
             self._work.appendleft((version, seed))
             deaths = self.deaths[slot]
@@ -237,8 +238,8 @@ class Evaluator:
             )
 
     def _record_result(self, version: int, seed: int, result: dict[str, Any]) -> None:
-        if self.on_episode is not None:
-            self.on_episode(result)
+        metrics.EVAL_EPISODES.inc()
+        metrics.EPISODE_WALL_SECONDS.observe(result["wall_seconds"])
         with self._lock:
             job = self._pending[version]
             job.results[seed] = result

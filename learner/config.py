@@ -67,10 +67,11 @@ class RaySection:
 
 @dataclass
 class MetricsSection:
-    """The ``[metrics]`` table: the learner's Prometheus endpoint (port 0 turns it off)."""
+    """The ``[metrics]`` table: the learner's Prometheus endpoint (a busy port falls back to a free one)."""
 
+    enabled: bool = True
     host: str = "127.0.0.1"
-    port: int = 0
+    port: int = 9400
 
 
 def _quickstart_env() -> EnvConfig:

@@ -27,6 +27,26 @@ from learner.config import RunConfig, describe_keys, load_run_config
 
 logger = logging.getLogger("learner")
 CONFIG_FILE = "config.json"
+TRIGGER_WORDS = (("forced", "forced"), ("step budget", "step_budget"),
+                 ("drop past the peak", "drop_past_peak"), ("plateau", "plateau"),
+                 ("late stage-one", "late_result"))
+
+
+def trigger_label(reason: str) -> str:
+    """Short, low-cardinality label of a controller decision's reason (for the metrics counter)."""
+    return next((label for words, label in TRIGGER_WORDS if words in reason), "none")
+
+
+def start_metrics_endpoint(host: str, port: int) -> str:
+    """Serve /metrics; if ``port`` is taken (another run), use a free one and say so."""
+    from common import metrics
+
+    try:
+        bound = metrics.serve(host, port)
+    except OSError:
+        bound = metrics.serve(host, 0)
+        logger.warning("metrics port %d is busy; serving on %d instead", port, bound)
+    return f"http://{host}:{bound}/metrics"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -108,6 +128,10 @@ class Run:
         self.state_path = run_dir / "state.json"
         self.state = self._load_state() if resume else {"version": 0, "submitted": [], "skipped_evals": 0}
         self._held: dict[int, Any] = {}
+        self._loader_wait_exported = 0.0
+        self.eval_wait_seconds = 0.0
+        self.training_seconds = 0.0
+        self.metrics_endpoint: str | None = None
 
     def _load_state(self) -> dict[str, Any]:
         if self.state_path.is_file():
@@ -170,8 +194,19 @@ class Run:
         self.state["submitted"].append(version)
         self.state["last_submitted_step"] = self.trainer.step
         self._save_state()
+        handed = time.perf_counter()
         self.evaluator.submit(version, self.trainer.step, self.trainer.stage,
                               self._to_numpy(self.trainer.policy.state_dict()))
+        self._count_eval_wait(time.perf_counter() - handed)
+        from common import metrics
+
+        metrics.WEIGHTS_VERSION.set(version)
+
+    def _count_eval_wait(self, seconds: float) -> None:
+        from common import metrics
+
+        self.eval_wait_seconds += seconds
+        metrics.EVAL_WAIT_SECONDS.inc(seconds)
 
     def observe_finished(self) -> None:
         """Feed finished evaluations to the controller in version order and act on its decisions."""
@@ -189,12 +224,25 @@ class Run:
                                 successes=record["successes"], episodes=record["episodes"])
             decision = self.controller.observe(result)
             observed.add(version)
+            self.export_evaluation(record, decision)
             print(f"[learner] eval v{version} step {record['step']} stage {record['stage']}: success "
                   f"{record['success_rate']:.2f} [{record['ci_low']:.2f}, {record['ci_high']:.2f}] -> "
                   f"{decision.action}: {decision.reason}", flush=True)
             if decision.action == "switch_to_stage_two":
                 self.switch_to_stage_two(decision)
         self.prune_checkpoints()
+
+    def export_evaluation(self, record: dict[str, Any], decision) -> None:
+        from common import metrics
+
+        metrics.EVAL_VERSION.set(record["version"])
+        metrics.EVAL_SUCCESS_RATE.set(record["success_rate"])
+        metrics.EVAL_SUCCESS_CI_LOW.set(record["ci_low"])
+        metrics.EVAL_SUCCESS_CI_HIGH.set(record["ci_high"])
+        metrics.EVAL_EPISODES_PER_SECOND.set(record["episodes_per_second"])
+        if self.controller.best is not None:
+            metrics.EVAL_SUCCESS_PEAK.set(self.controller.best.success_rate)
+        metrics.CONTROLLER_DECISIONS.labels(decision.action, trigger_label(decision.reason)).inc()
 
     def switch_to_stage_two(self, decision) -> None:
         best = self.version_path(decision.reload_version)
@@ -213,6 +261,22 @@ class Run:
         for version in self.state["submitted"]:
             if version != best and version in observed:
                 self.version_path(version).unlink(missing_ok=True)
+
+    def export_round(self, stats) -> None:
+        from common import metrics
+
+        metrics.TRAIN_LOSS.set(stats.train_loss)
+        if stats.validation_loss is not None:
+            metrics.VALIDATION_LOSS.set(stats.validation_loss)
+        metrics.SAMPLES_PER_SECOND.set(stats.samples_per_second)
+        metrics.GRADIENT_STEPS.set(stats.step)
+        metrics.STAGE.set(stats.stage)
+        metrics.BATCH_SIZE.set(stats.batch_size)
+        metrics.UPDATES_PER_ROUND.set(stats.updates)
+        wait = getattr(self.source, "wait_seconds", 0.0)
+        metrics.LOADER_WAIT_SECONDS.inc(max(0.0, wait - self._loader_wait_exported))
+        self._loader_wait_exported = wait
+        metrics.PENDING_EVALUATIONS.set(self.evaluator.outstanding())
 
     def append_round(self, stats) -> None:
         with open(self.run_dir / "train.jsonl", "a") as handle:
@@ -243,8 +307,10 @@ class Run:
                 time.sleep(0.5)
                 self.observe_finished()
                 continue
+            iteration_started = time.perf_counter()
             stats = self.trainer.train_round()
             self.append_round(stats)
+            self.export_round(stats)
             val = f"{stats.validation_loss:.4f}" if stats.validation_loss is not None else "n/a"
             print(f"[learner] step {stats.step} stage {stats.stage}: train loss {stats.train_loss:.4f}, "
                   f"val loss {val}, {stats.samples_per_second:.0f} samples/s", flush=True)
@@ -253,8 +319,18 @@ class Run:
                 self.submit_evaluation()
             self.trainer.save(self.checkpoints / "latest.pt")
             self._save_state()
+            observing = time.perf_counter()
             self.observe_finished()
+            self._count_eval_wait(time.perf_counter() - observing)
+            self.training_seconds += time.perf_counter() - iteration_started
         self.observe_finished()
+
+    def stall_fraction(self) -> float | None:
+        """Share of the training loop's wall time spent waiting for batches or on evaluation hand-off."""
+        if self.training_seconds <= 0:
+            return None
+        waited = getattr(self.source, "wait_seconds", 0.0) + self.eval_wait_seconds
+        return waited / self.training_seconds
 
     def finish(self, started: float) -> dict[str, Any]:
         best = self.controller.best
@@ -279,6 +355,10 @@ class Run:
             "skipped_evaluations": self.state["skipped_evals"],
             "actor_deaths": self.evaluator.total_deaths,
             "loader_wait_seconds": getattr(self.source, "wait_seconds", None),
+            "eval_handoff_seconds": self.eval_wait_seconds,
+            "training_seconds": self.training_seconds,
+            "learner_stall_fraction": self.stall_fraction(),
+            "metrics_endpoint": self.metrics_endpoint,
             "wall_seconds": time.perf_counter() - started,
         }
         partial = self.run_dir / "summary.json.partial"
@@ -335,6 +415,9 @@ def main(argv: list[str] | None = None) -> int:
         if created:
             shutil.rmtree(run_dir, ignore_errors=True)
         raise
+    if config.metrics.enabled:
+        run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
+        print(f"[learner] metrics: {run.metrics_endpoint}", flush=True)
     print(f"[learner] run directory: {run_dir}", flush=True)
     try:
         if args.resume:

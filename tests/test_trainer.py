@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import random
 import tomllib
 from pathlib import Path
@@ -125,6 +126,15 @@ def test_training_drives_the_loss_down(source, policy_config):
     assert rounds[-1].train_loss < rounds[0].train_loss / 5
     assert rounds[-1].validation_loss < 0.8 * initial  # it generalises to held-out episodes, if modestly
     assert rounds[-1].samples_per_second > 0
+
+
+def test_bfloat16_autocast_round_trains(source):
+    trainer = Trainer(small_config(amp=True), SMALL_GP2E, source, seed=0)
+    before = trainer.policy.head.mlp[-1].weight.clone()
+    stats = trainer.train_round()
+    assert math.isfinite(stats.train_loss) and math.isfinite(stats.validation_loss)
+    assert trainer.policy.head.mlp[-1].weight.dtype == torch.float32
+    assert not torch.equal(trainer.policy.head.mlp[-1].weight, before)
 
 
 def test_validation_loss_is_the_mse_over_held_out_episodes(source):

@@ -104,8 +104,9 @@ class FourierRelativeBias(nn.Module):
 
     def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) -> query columns (B, H, N, 2M) and key columns (B, H, N, 2M)."""
-        phase = (xyz.float() @ self.frequencies.t()).unsqueeze(1)  # (B, 1, N, M)
-        cos, sin = phase.cos(), phase.sin()
+        with torch.autocast(xyz.device.type, enabled=False):  # phases of several radians need fp32
+            phase = (xyz.float() @ self.frequencies.t()).unsqueeze(1)  # (B, 1, N, M)
+            cos, sin = phase.cos(), phase.sin()
         a = self.cos_amplitude[None, :, None, :]
         c = self.sin_amplitude[None, :, None, :]
         query_columns = torch.cat([a * cos + c * sin, a * sin - c * cos], dim=-1)

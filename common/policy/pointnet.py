@@ -36,8 +36,10 @@ def point_features(xyz: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
 
 
 def max_over_points(x: torch.Tensor) -> torch.Tensor:
-    """(B, N, C) -> (B, C). Pooling the (B, C, N) view is several times faster than ``amax`` or
-    ``max(dim=1)`` on CPU (forward and backward) for the channels-last layout."""
+    """(B, N, C) -> (B, C). On CPU, pooling the (B, C, N) view is several times faster than ``amax`` or
+    ``max(dim=1)`` (forward and backward); on CUDA its backward has no deterministic kernel, so ``amax``."""
+    if x.is_cuda:
+        return x.amax(dim=1)
     return F.adaptive_max_pool1d(x.transpose(1, 2), 1).squeeze(-1)
 
 

@@ -133,7 +133,7 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
         keep_host_memory=spec["keep_host_memory"],
     )
     trainer = Trainer(config, policy_config, source, device)
-    batch = trainer._to_device(source.train_batch(batch_size, 0))
+    batch = trainer.to_device(source.train_batch(batch_size, 0))
     peak = matmul_peak(spec["matmul_size"], 2, device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)

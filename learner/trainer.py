@@ -49,7 +49,7 @@ class TrainerConfig:
     batch_size: int = 256
     updates_per_round: int = 500
     validation_batch_size: int = 256
-    # bfloat16 autocast (no loss scaling needed); meant for GPUs, off by default.
+    # bfloat16 autocast (no loss scaling needed); meant for GPUs (it also runs on CPU), off by default.
     amp: bool = False
     # torch.compile the training forward; meant for GPUs, off by default.
     compile: bool = False
@@ -137,7 +137,8 @@ class Trainer:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
 
-    def _to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """A source batch as tensors on the training device."""
         return {
             key: torch.from_numpy(value).to(self.device, non_blocking=True) for key, value in batch.items()
         }
@@ -157,7 +158,7 @@ class Trainer:
         loss_sum = torch.zeros((), device=self.device)
         start = time.perf_counter()
         for _ in range(self.updates_per_round):
-            batch = self._to_device(self.source.train_batch(self.batch_size, self.step))
+            batch = self.to_device(self.source.train_batch(self.batch_size, self.step))
             loss_sum += self.update(batch)
             self.step += 1
         train_loss = loss_sum.item() / self.updates_per_round  # .item() waits for the device to finish
@@ -181,7 +182,7 @@ class Trainer:
         self.policy.eval()
         squared_error, count = 0.0, 0
         for numpy_batch in self.source.validation_batches(self.config.validation_batch_size):
-            batch = self._to_device(numpy_batch)
+            batch = self.to_device(numpy_batch)
             with self._autocast():
                 mean = self.policy(batch)
             squared_error += F.mse_loss(mean.float(), batch["action"], reduction="sum").item()
@@ -213,8 +214,8 @@ class Trainer:
             "trainer_config": to_dict(self.config),
             "policy_config": to_dict(self.policy_config),
             "state_dim": self.source.state_dim,
-            "action_low": [float(x) for x in self.source.action_low],
-            "action_high": [float(x) for x in self.source.action_high],
+            "action_low": self.policy.head.action_low.tolist(),
+            "action_high": self.policy.head.action_high.tolist(),
             "rng": capture_rng_states(),
         }
 

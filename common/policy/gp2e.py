@@ -98,10 +98,6 @@ class FourierRelativeBias(nn.Module):
         self.cos_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * POSITION_BIAS_INIT_STD)
         self.sin_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * POSITION_BIAS_INIT_STD)
 
-    @property
-    def width(self) -> int:
-        return 2 * self.frequencies.shape[0]
-
     def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) -> query columns (B, H, N, 2M) and key columns (B, H, N, 2M)."""
         with torch.autocast(xyz.device.type, enabled=False):  # phases of several radians need fp32

@@ -119,9 +119,10 @@ def build_dashboard(uid: str, title: str, description: str, rows: list[tuple[str
 
 
 def stage_switch_annotation() -> dashboard.AnnotationQuery:
-    """A marker wherever the training stage changed (the two-stage switch), on every time panel."""
+    """A region from the two-stage switch on, one minute long: stage two now and not a minute ago."""
+    stage = series(metrics.STAGE)
     return (dashboard.AnnotationQuery().name("stage switch").datasource(DATASOURCE).enable(True)
-            .icon_color("orange").expr(f"changes({series(metrics.STAGE)}[{RATE_WINDOW}]) > 0"))
+            .icon_color("orange").expr(f"({stage} > 1) unless ({stage} offset 1m > 1)"))
 
 
 def training_dashboard() -> dict:

@@ -60,8 +60,10 @@ def default_token_file() -> str:
     return os.environ.get("RAY_AUTH_TOKEN_PATH") or str(Path("~/.ray/auth_token").expanduser())
 
 
-def seconds_text(seconds: float) -> str:
-    return f"{seconds:g}s"
+def duration_text(seconds: float) -> str:
+    """A Prometheus duration: whole units only ("800ms", "10s")."""
+    milliseconds = round(seconds * 1000)
+    return f"{milliseconds // 1000}s" if milliseconds % 1000 == 0 else f"{milliseconds}ms"
 
 
 def render(learner_targets: list[str], sd_file: str, token_file: str, scrape_interval: float = 10.0) -> str:
@@ -69,12 +71,12 @@ def render(learner_targets: list[str], sd_file: str, token_file: str, scrape_int
     if scrape_interval <= 0:
         raise ValueError(f"--scrape-interval must be positive, got {scrape_interval}")
     return TEMPLATE.format(
-        interval=seconds_text(scrape_interval),
-        timeout=seconds_text(max(0.5, scrape_interval * 0.8)),
+        interval=duration_text(scrape_interval),
+        timeout=duration_text(max(0.5, scrape_interval * 0.8)),
         learner_targets=json.dumps(learner_targets),
         token_file=json.dumps(token_file),
         sd_file=json.dumps(sd_file),
-        sd_refresh=seconds_text(min(30.0, max(1.0, scrape_interval))),
+        sd_refresh=duration_text(min(30.0, max(1.0, scrape_interval))),
     )
 
 

@@ -118,9 +118,11 @@ def _merge(defaults: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
-def load_run_config(path: str | None = None, overrides: list[str] | None = None) -> RunConfig:
-    """Quickstart defaults <- TOML file <- ``--set`` overrides, validated; errors name the key."""
-    data = load_toml(path) if path else {}
+def load_run_config(paths: list | None = None, overrides: list[str] | None = None) -> RunConfig:
+    """Quickstart defaults <- TOML files in order <- ``--set`` overrides, validated; errors name the key."""
+    data: dict[str, Any] = {}
+    for path in paths or []:
+        data = _merge(data, load_toml(path))
     data = apply_overrides(data, overrides or [])
     task = data.get("env", {}).get("task") if isinstance(data.get("env"), dict) else None
     if task is not None and task not in TASKS:

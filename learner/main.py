@@ -59,7 +59,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "Presets for the paper's methods and tasks are in configs/.\n\n"
         "Config keys (TOML tables; set any of them with --set section.key=value):\n" + describe_keys(),
     )
-    parser.add_argument("--config", help="TOML config file (unset keys keep the quickstart defaults)")
+    parser.add_argument("--config", action="append", default=[], metavar="FILE.toml",
+                        help="TOML config; repeat to layer files, e.g. a task preset then a method preset "
+                        "(later files win; unset keys keep the quickstart defaults)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config key, e.g. --set trainer.batch_size=64 (repeatable)")
     parser.add_argument("--resume", metavar="RUN_DIR",

@@ -240,15 +240,12 @@ def test_load_refuses_a_source_of_another_state_size(source, tmp_path):
     [("I", "pointnet", False), ("II", "pointnet", True), ("III", "gp2e", False), ("IV", "gp2e", True)],
 )
 def test_method_presets(name, backbone, two_stage):
-    data = tomllib.loads((PRESETS / f"method_{name}.toml").read_text())
-    policy = from_dict(PolicyConfig, data["policy"], prefix="policy")
-    trainer = from_dict(TrainerConfig, data["trainer"], prefix="trainer")
-    assert policy.backbone == backbone
-    assert dataclasses.asdict(trainer) == dataclasses.asdict(TrainerConfig())
-    assert policy.gp2e == GP2EConfig()
-    assert data["two_stage"] == {
-        "enabled": two_stage,
-        "batch_scale": 0.8,
-        "updates_scale": 0.9,
-        "reset_optimizer": False,
-    }
+    from learner.config import load_run_config
+
+    config = load_run_config([PRESETS / f"method_{name}.toml"])
+    assert config.policy.backbone == backbone
+    assert dataclasses.asdict(config.trainer) == dataclasses.asdict(TrainerConfig())
+    assert config.policy.gp2e == GP2EConfig()
+    assert config.controller.two_stage is two_stage
+    assert (config.controller.batch_scale, config.controller.updates_scale) == (0.8, 0.9)
+    assert config.controller.reset_optimizer is False

@@ -1,0 +1,85 @@
+"""``ray job submit -- python -m learner.main`` against a Ray head started here with token auth."""
+
+import json
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+RAY = str(Path(sys.executable).with_name("ray"))
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.fixture
+def token_auth_head(tmp_path):
+    """A separate Ray head with its own token; stopped by this fixture (not `ray stop`, which would stop
+    every Ray cluster on the machine)."""
+    token = tmp_path / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    venv_bin = str(Path(sys.executable).parent)  # the job's `python` must be the project's
+    env = {**os.environ, "RAY_AUTH_TOKEN_PATH": str(token), "RAY_AUTH_MODE": "token",
+           "PATH": os.pathsep.join([venv_bin, os.environ.get("PATH", "")])}
+    dashboard_port = free_port()
+    ray_temp = tempfile.mkdtemp(prefix="gp2e-ray-")  # short: Ray's socket paths must fit in 107 bytes
+    head = subprocess.Popen(
+        [RAY, "start", "--head", "--block", "--num-cpus=3", f"--port={free_port()}",
+         "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard_port}", "--include-dashboard=true",
+         f"--temp-dir={ray_temp}"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    address = f"http://127.0.0.1:{dashboard_port}"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            probe = subprocess.run([RAY, "job", "list", "--address", address], env=env, capture_output=True)
+            if probe.returncode == 0:
+                break
+            time.sleep(1)
+        else:
+            pytest.fail("the token-auth Ray head did not come up")
+        yield address, env
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait()
+        shutil.rmtree(ray_temp, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, canary_shards, tmp_path):
+    address, env = token_auth_head
+    wrong = tmp_path / "wrong_token"
+    wrong.write_text("not-the-token")
+    refused = subprocess.run([RAY, "job", "list", "--address", address], capture_output=True, text=True,
+                             env={**env, "RAY_AUTH_TOKEN_PATH": str(wrong)})
+    assert refused.returncode != 0
+
+    run_dir = tmp_path / "job-run"
+    submit = subprocess.run(
+        [RAY, "job", "submit", "--address", address, "--working-dir", ".", "--runtime-env",
+         "configs/ray_runtime_env.yaml", "--", "python", "-m", "learner.main", "--run-dir", str(run_dir),
+         "--set", f"data.shards={canary_shards}", "--set", "run.max_steps=20",
+         "--set", "trainer.updates_per_round=10", "--set", "trainer.batch_size=16",
+         "--set", "eval.episodes=2", "--set", "eval.max_episode_steps=5", "--set", "env.sim_device=cpu",
+         "--set", "metrics.enabled=false"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert submit.returncode == 0, submit.stdout[-3000:] + submit.stderr[-3000:]
+    assert "succeeded" in submit.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["steps"] == 20 and summary["evaluations"] >= 1

@@ -1,0 +1,87 @@
+"""Watch a policy: play a few evaluation episodes of a checkpoint and save each as an animated GIF.
+
+Frames come from the simulator's render camera (``render_mode="rgb_array"``), not from the point
+cloud the policy sees, so a person can tell what the robot did. GIFs are written with Pillow (no
+video codec needed) and downscaled to keep them small enough to attach to a report.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from PIL import Image
+
+from common.config import ConfigError, from_dict
+from common.envs import EnvConfig
+
+
+def env_config_for(checkpoint: Path, task: str, env_config: EnvConfig | dict[str, Any] | None) -> EnvConfig:
+    """The env the checkpoint was trained on: given, else its run's config.json, else the task's defaults."""
+    if env_config is None:
+        for folder in (checkpoint.parent, checkpoint.parent.parent):
+            if (folder / "config.json").is_file():
+                env_config = json.loads((folder / "config.json").read_text())["env"]
+                break
+    if env_config is None:
+        config = EnvConfig(task=task)
+    else:
+        config = env_config if isinstance(env_config, EnvConfig) else from_dict(EnvConfig, dict(env_config))
+    if config.task != task:
+        raise ConfigError(f"{checkpoint} was trained on {config.task}, not {task}")
+    return config
+
+
+def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out_dir: str | Path,
+                    env_config: EnvConfig | dict[str, Any] | None = None, max_steps: int = 100,
+                    fps: int = 10, frame_size: int = 256) -> list[Path]:
+    """Play one episode per seed with the policy mean and write ``<task>-seed<seed>.gif`` for each.
+
+    ``max_steps`` caps an episode (the env's own limit applies first); ``frame_size`` is the longer
+    side of a frame in pixels. Returns the GIF paths in seed order.
+    """
+    import dataclasses
+
+    import torch
+
+    from common.envs import make_env
+    from learner.checkpoint import policy_from_checkpoint
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"no checkpoint at {checkpoint}")
+    config = env_config_for(checkpoint, task, env_config)
+    config = dataclasses.replace(config, env_kwargs={**config.env_kwargs, "render_mode": "rgb_array"})
+    policy = policy_from_checkpoint(checkpoint)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(config)
+    paths = []
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            frames = [render_frame(env, frame_size)]
+            for _ in range(max_steps):
+                batch = {key: torch.from_numpy(value).unsqueeze(0) for key, value in obs.items()}
+                with torch.no_grad():
+                    action = policy.act(batch)[0].numpy()
+                obs, _reward, terminated, truncated, _info = env.step(action)
+                frames.append(render_frame(env, frame_size))
+                if terminated or truncated:
+                    break
+            path = out / f"{task}-seed{seed}.gif"
+            frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0,
+                           optimize=True)
+            paths.append(path)
+    finally:
+        env.close()
+    return paths
+
+
+def render_frame(env, frame_size: int) -> Image.Image:
+    """The render camera's current picture, downscaled to ``frame_size`` on its longer side."""
+    picture = Image.fromarray(env.render())
+    picture.thumbnail((frame_size, frame_size))
+    return picture

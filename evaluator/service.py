@@ -124,14 +124,16 @@ class Evaluator:
                 self.deaths.append(0)
                 self._alive.append(True)
 
-    def submit(self, version: int, step: int, stage: int, weights: dict[str, Any]) -> None:
-        """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list; returns at once."""
+    def submit(self, version: int, step: int, stage: int, weights: dict[str, Any],
+               seeds: list[int] | None = None) -> None:
+        """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list (or ``seeds``);
+        returns at once."""
         self._raise_failure()
         reference = self._ray.put(weights)
         with self._lock:
             if version in self._pending:
                 raise ValueError(f"version {version} is already being evaluated")
-            seeds = self.config.seeds()
+            seeds = list(seeds) if seeds is not None else self.config.seeds()
             self._pending[version] = _Pending(version, step, stage, reference, seeds, time.perf_counter())
             self._work.extend((version, seed) for seed in seeds)
 

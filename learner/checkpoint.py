@@ -4,7 +4,9 @@ A checkpoint is a dict of tensors and plain Python values only (no numpy arrays,
 the restricted unpickler can read it and a checkpoint can never run code on load. Keys:
 
     format, model, optimizer, step, stage, batch_size, updates_per_round, seed,
-    trainer_config, policy_config, state_dim, action_low, action_high, rng
+    trainer_config, policy_config, state_dim, action_low, action_high, rng, metadata
+
+``metadata`` holds plain values the driver adds, such as the env config the policy was trained for.
 
 ``rng`` holds the torch (and CUDA), numpy and python generator states.
 """

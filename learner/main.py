@@ -119,6 +119,7 @@ class Run:
             self.trainer = Trainer.load(latest, self.source, device)
         else:
             self.trainer = Trainer(config.trainer, config.policy, self.source, device, config.run.seed)
+        self.trainer.metadata = {"env": to_dict(config.env)}
         log_path = run_dir / "controller.jsonl"
         self.controller = Controller.resume(config.controller, config.trainer.batch_size,
                                             config.trainer.updates_per_round, log_path)

@@ -128,6 +128,7 @@ class Trainer:
         self.stage = 1
         self.batch_size = config.batch_size
         self.updates_per_round = config.updates_per_round
+        self.metadata: dict[str, Any] = {}  # plain values saved with checkpoints (e.g. the env config)
 
     def _new_optimizer(self) -> torch.optim.Adam:
         return torch.optim.Adam(self.policy.parameters(), lr=self.config.lr)
@@ -217,6 +218,7 @@ class Trainer:
             "action_low": self.policy.head.action_low.tolist(),
             "action_high": self.policy.head.action_high.tolist(),
             "rng": capture_rng_states(),
+            "metadata": self.metadata,
         }
 
     def save(self, path: str | Path) -> Path:
@@ -252,5 +254,6 @@ class Trainer:
         trainer.stage = payload["stage"]
         trainer.batch_size = payload["batch_size"]
         trainer.updates_per_round = payload["updates_per_round"]
+        trainer.metadata = payload.get("metadata", {})
         restore_rng_states(payload["rng"])
         return trainer

@@ -72,6 +72,17 @@ def test_end_to_end_with_a_forced_stage_switch(canary_shards, tmp_path):
     assert best["step"] == summary["best"]["step"]
     steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
     assert steps == sorted(steps) and max(steps) >= 30
+    assert best["metadata"]["env"]["n_points"] == 256
+
+    evaluation = subprocess.run(
+        [sys.executable, "-m", "evaluator.main", "--checkpoint", str(run_dir / "best.pt"), "--episodes", "2",
+         "--seeds", "2", "--max-episode-steps", "4", "--json", str(tmp_path / "standalone.json")],
+        cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+    assert "PickCube-v0 gp2e: " in evaluation.stdout and " ± " in evaluation.stdout
+    standalone = json.loads((tmp_path / "standalone.json").read_text())
+    assert [sorted(r["seed"] for r in record["results"]) for record in standalone] == [
+        [200_000, 200_001], [200_002, 200_003]]
 
 
 @pytest.mark.slow

@@ -1,0 +1,113 @@
+"""``python -m evaluator.main``: evaluate checkpoints on a task and print the paper's Table I form.
+
+Each checkpoint is evaluated on ``--seeds`` disjoint lists of ``--episodes`` episode seeds (the same
+lists for every checkpoint, so checkpoints compare pair by pair) with the deterministic policy mean,
+by a pool of env actors on Ray. Success is ManiSkill2's ``info["success"]`` at the episode's last step
+(episodes end on success or at the time limit). The result is ``mean ± std`` over every
+(checkpoint, seed list) pair: pass the checkpoints of three training seeds to get the paper's protocol.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from common.cli import run_cli
+from common.config import ConfigError, from_dict, to_dict
+from common.envs import TASKS, EnvConfig
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m evaluator.main", description=__doc__.split("\n\n")[0]
+                                     .split(": ", 1)[1], epilog=__doc__.split("\n\n")[1],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", action="append", required=True, metavar="CKPT",
+                        help="checkpoint (.pt from a run, e.g. RUN_DIR/best.pt); repeat for several")
+    parser.add_argument("--task", help="task to evaluate on (default: the checkpoint's); one of "
+                        + ", ".join(TASKS))
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per seed list (default 100)")
+    parser.add_argument("--seeds", type=int, default=3, help="number of disjoint seed lists (default 3)")
+    parser.add_argument("--seed-base", type=int, default=200_000, help="first episode seed (default 200000)")
+    parser.add_argument("--workers", type=int, default=2, help="env actors (default 2)")
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="cap episode length")
+    parser.add_argument("--sim-device", choices=["auto", "cpu", "cuda"], default=None,
+                        help="simulator device (default: the checkpoint's env setting)")
+    parser.add_argument("--level-dir", help="Pinch/Write level files")
+    parser.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    parser.add_argument("--json", dest="json_out", help="also write every episode's result to this file")
+    parser.add_argument("--label", default=None, help="row name in the table (default: the backbone)")
+    return parser.parse_args(argv)
+
+
+def env_for(payload: dict, task: str | None, sim_device: str | None, level_dir: str | None) -> EnvConfig:
+    """The env the checkpoint was trained for (frame, points, control mode), on the requested task."""
+    trained = payload.get("metadata", {}).get("env")
+    if trained is None:
+        if task is None:
+            raise ConfigError("the checkpoint does not record its env; pass --task "
+                              "(and check n_points and the frame)")
+        trained = {"task": task}
+    env = from_dict(EnvConfig, trained)
+    if task is not None and task != env.task:
+        raise ConfigError(f"--task {task} differs from the task the checkpoint was trained on ({env.task})")
+    if sim_device is not None:
+        env.sim_device = sim_device
+    if level_dir is not None:
+        env.level_dir = level_dir
+    return env
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.task is not None and args.task not in TASKS:
+        raise ConfigError(f"--task: unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    if args.episodes < 1 or args.seeds < 1 or args.workers < 1:
+        raise ConfigError("--episodes, --seeds and --workers must be at least 1")
+    from actors.env_actor import state_dict_to_numpy
+    from evaluator.service import EvalConfig, Evaluator
+    from evaluator.stats import format_mean_std, format_table
+    from learner.checkpoint import load_checkpoint
+    from learner.main import connect_ray
+
+    payloads = []
+    for path in args.checkpoint:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        payloads.append(load_checkpoint(path))
+    env = env_for(payloads[0], args.task, args.sim_device, args.level_dir)
+    connect_ray(args.address, None)
+    spec = {key: payloads[0][key] for key in ("state_dim", "action_low", "action_high")}
+    spec["policy_config"] = payloads[0]["policy_config"]
+    config = EvalConfig(episodes=args.episodes, num_actors=args.workers,
+                        max_episode_steps=args.max_episode_steps)
+    evaluator = Evaluator(config, to_dict(env), spec)
+    seed_lists = [[args.seed_base + k * args.episodes + i for i in range(args.episodes)]
+                  for k in range(args.seeds)]
+    try:
+        job = 0
+        for payload in payloads:
+            for seeds in seed_lists:
+                job += 1
+                weights = state_dict_to_numpy(payload["model"])
+                evaluator.submit(job, payload["step"], payload["stage"], weights, seeds=seeds)
+        summaries = sorted(evaluator.wait(), key=lambda summary: summary.version)
+    finally:
+        evaluator.close()
+    rates = [summary.success_rate for summary in summaries]
+    label = args.label or payloads[0]["policy_config"]["backbone"]
+    for index, summary in enumerate(summaries):
+        checkpoint = args.checkpoint[index // args.seeds]
+        print(f"{checkpoint} seeds[{index % args.seeds}]: {summary.successes}/{summary.episodes} = "
+              f"{summary.success_rate:.2f} [{summary.ci_low:.2f}, {summary.ci_high:.2f}]")
+    print(f"\n{env.task} {label}: {format_mean_std(rates)} "
+          f"({len(payloads)} checkpoint(s) x {args.seeds} seed list(s) x {args.episodes} episodes)\n")
+    print(format_table({label: {env.task: rates}}))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps([summary.to_dict() for summary in summaries], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,269 @@
+"""``python -m actors.generate``: scripted-expert demos in the official ManiSkill2 format, on Ray workers.
+
+Each worker (a Ray actor) hosts one simulator in ``pd_joint_pos`` (the official demos' control mode) with
+no observations, and records every episode through ManiSkill2's own ``RecordEpisode``. Episode k is
+reset with seed ``--seed + k``, so the same arguments give the same demos whatever the worker count.
+Only successful episodes are kept (``--keep-failed`` keeps all); dropped ones are counted and listed.
+
+Output in DIR: ``trajectory.h5`` + ``trajectory.json`` (episodes renumbered 0.. in seed order, as
+ManiSkill2's merge tool does) and ``generation.json`` (every episode's outcome, the success rate, worker
+restarts). Finished episodes are kept in ``DIR/.generate-parts`` until the end, so an interrupted run
+continues where it stopped when rerun with the same arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+
+from actors.experts import EXPERT_TASKS, make_expert
+from actors.experts.base import SOURCE_CONTROL_MODE, RecordedEpisode, record_episode
+from actors.ray_work import EpisodeDispatcher, connect_ray
+from common.cli import run_cli
+from common.config import ConfigError
+from common.envs import EnvConfig, EnvError, make_raw_env
+
+PARTS_DIR = ".generate-parts"
+SETTINGS_FILE = "settings.json"
+TRAJECTORY_NAME = "trajectory"
+REPORT_FILE = "generation.json"
+
+
+class ExpertWorker:
+    """One simulator and one expert; ``run(seed)`` records one episode (a Ray actor in ``generate``)."""
+
+    def __init__(self, task: str, sim_device: str, max_steps: int | None, keep_failed: bool):
+        self.config = EnvConfig(task=task, control_mode=SOURCE_CONTROL_MODE, sim_device=sim_device)
+        self.max_steps = max_steps
+        self.keep_failed = keep_failed
+        self.env = None
+
+    def start(self) -> tuple[int, str | None]:
+        try:
+            self.env = make_raw_env(self.config, obs_mode="none")
+        except EnvError as exc:
+            return os.getpid(), str(exc)
+        self.expert = make_expert(self.config.task)
+        return os.getpid(), None
+
+    def run(self, seed: int) -> RecordedEpisode:
+        return record_episode(self.env, self.expert, seed, self.max_steps, self.keep_failed)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m actors.generate",
+        description="Generate demos with a scripted expert, in parallel Ray workers, into DIR/trajectory.h5 "
+        "+ trajectory.json (the official ManiSkill2 layout, control mode pd_joint_pos). Only successful "
+        "episodes are kept; DIR/generation.json lists every episode's outcome. Rerun the same command to "
+        "continue an interrupted run.",
+        epilog="Ray: joins --address or $RAY_ADDRESS if given, else starts a local Ray (token auth on). "
+        "Then convert: python -m actors.convert --demos DIR/trajectory.h5 --out SHARDS --workers N",
+    )
+    parser.add_argument("--task", required=True, help=f"a task with an expert: {', '.join(EXPERT_TASKS)}")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
+    parser.add_argument("--workers", type=int, default=2, help="parallel workers, one simulator each")
+    parser.add_argument("--out", required=True, help="output folder for trajectory.h5/.json")
+    parser.add_argument("--seed", type=int, default=0, help="first episode's seed; episode k uses seed+k")
+    parser.add_argument("--sim-device", default="auto", choices=["auto", "cpu", "cuda"],
+                        help="simulator device (default auto: cuda if usable, else the CPU path)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="cut episodes after this many steps (default: the task's time limit)")
+    parser.add_argument("--keep-failed", action="store_true", help="keep unsuccessful episodes too")
+    parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
+    args = parser.parse_args(argv)
+    for name in ("episodes", "workers"):
+        if getattr(args, name) < 1:
+            raise ConfigError(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed must not be negative, got {args.seed}")
+    if args.task not in EXPERT_TASKS:
+        raise ConfigError(
+            f"--task {args.task}: no scripted expert; experts exist for {', '.join(EXPERT_TASKS)}"
+        )
+    return args
+
+
+class PartStore:
+    """Finished episodes of one generation run, one file set per seed, until they are merged."""
+
+    def __init__(self, out_dir: Path, settings: dict[str, Any]):
+        self.root = out_dir / PARTS_DIR
+        self.root.mkdir(parents=True, exist_ok=True)
+        settings_path = self.root / SETTINGS_FILE
+        if settings_path.is_file():
+            existing = json.loads(settings_path.read_text())
+            if existing != settings:
+                changed = ", ".join(key for key in settings if existing.get(key) != settings[key])
+                raise ConfigError(
+                    f"{self.root} holds an unfinished generation with other settings ({changed} differ); "
+                    f"rerun it with the same arguments or delete {self.root}"
+                )
+        else:
+            settings_path.write_text(json.dumps(settings, indent=1))
+
+    def _stem(self, seed: int) -> Path:
+        return self.root / f"seed-{seed:08d}"
+
+    def outcome(self, seed: int) -> dict[str, Any] | None:
+        path = self._stem(seed).with_suffix(".outcome.json")
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def has_trajectory(self, seed: int) -> bool:
+        return self._stem(seed).with_suffix(".h5").is_file()
+
+    def trajectory(self, seed: int) -> tuple[Path, dict[str, Any]]:
+        stem = self._stem(seed)
+        return stem.with_suffix(".h5"), json.loads(stem.with_suffix(".json").read_text())
+
+    def save(self, seed: int, recorded: RecordedEpisode) -> None:
+        """Trajectory files first, the outcome last: an outcome on disk means the seed is complete."""
+        stem = self._stem(seed)
+        if recorded.h5_bytes is not None:
+            _write_atomically(stem.with_suffix(".h5"), recorded.h5_bytes)
+            _write_atomically(stem.with_suffix(".json"), json.dumps(recorded.json_document).encode())
+        _write_atomically(stem.with_suffix(".outcome.json"), json.dumps(recorded.outcome.to_dict()).encode())
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root)
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
+
+
+def merge_parts(parts: PartStore, seeds: Sequence[int], out_dir: Path) -> int:
+    """Write the kept episodes, in seed order, as one trajectory.h5/.json; returns how many."""
+    h5_path = out_dir / f"{TRAJECTORY_NAME}.h5"
+    json_path = out_dir / f"{TRAJECTORY_NAME}.json"
+    h5_temp = h5_path.with_name(f".{h5_path.name}.tmp")
+    json_temp = json_path.with_name(f".{json_path.name}.tmp")
+    document: dict[str, Any] | None = None
+    episodes = []
+    with h5py.File(h5_temp, "w") as merged:
+        for seed in seeds:
+            if not parts.has_trajectory(seed):
+                continue
+            part_h5, part_json = parts.trajectory(seed)
+            if document is None:
+                document = {key: value for key, value in part_json.items() if key != "episodes"}
+            elif part_json["env_info"] != document["env_info"]:
+                raise ConfigError(f"{part_h5}: recorded with other env settings than the first episode")
+            [record] = part_json["episodes"]
+            episode_id = len(episodes)
+            with h5py.File(part_h5, "r") as part:
+                part.copy(part[f"traj_{record['episode_id']}"], merged, f"traj_{episode_id}")
+            episodes.append({**record, "episode_id": episode_id})
+    if document is None:
+        h5_temp.unlink()
+        return 0
+    json_temp.write_text(json.dumps({**document, "episodes": episodes}, indent=2))
+    os.replace(h5_temp, h5_path)
+    os.replace(json_temp, json_path)
+    return len(episodes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out_dir = Path(args.out)
+    if (out_dir / f"{TRAJECTORY_NAME}.h5").exists():
+        raise ConfigError(
+            f"--out {out_dir} already holds {TRAJECTORY_NAME}.h5; choose another folder or delete it"
+        )
+    seeds = [args.seed + k for k in range(args.episodes)]
+    settings = {
+        "task": args.task, "seeds": seeds, "max_steps": args.max_steps, "keep_failed": args.keep_failed
+    }
+    parts = PartStore(out_dir, settings)
+    todo = [seed for seed in seeds if parts.outcome(seed) is None]
+    started = time.perf_counter()
+    report = None
+    if todo:
+        report = _run_workers(args, parts, todo, len(seeds))
+        if report.gave_up:
+            print(f"error: {len(report.gave_up)} episodes lost their worker {report.restarts} times "
+                  f"(seeds {report.gave_up}); rerun the same command to retry them", file=sys.stderr)
+            return 1
+    outcomes = [parts.outcome(seed) for seed in seeds]
+    n_kept = merge_parts(parts, seeds, out_dir)
+    summary = _summary(args, outcomes, n_kept, report, time.perf_counter() - started)
+    (out_dir / REPORT_FILE).write_text(json.dumps(summary, indent=1))
+    parts.remove()
+    succeeded = summary["n_success"]
+    print(f"{args.task}: expert success {succeeded}/{len(seeds)} ({summary['success_rate']:.0%}), "
+          f"kept {n_kept}, dropped {summary['n_dropped']}, worker restarts {summary['worker_restarts']}, "
+          f"{summary['wall_seconds']:.0f} s", flush=True)
+    for outcome in outcomes:
+        if not outcome["success"]:
+            print(f"  seed {outcome['seed']}: {outcome['reason']}", flush=True)
+    if n_kept == 0:
+        print(f"error: no episode was kept, {out_dir}/{TRAJECTORY_NAME}.h5 not written", file=sys.stderr)
+        return 1
+    print(f"wrote {out_dir / (TRAJECTORY_NAME + '.h5')} and .json; outcomes in {out_dir / REPORT_FILE}")
+    return 0
+
+
+def _run_workers(args: argparse.Namespace, parts: PartStore, todo: list[int], total: int):
+    import ray
+    from tqdm import tqdm
+
+    connect_ray(args.address, num_cpus=args.workers)
+    worker_class = ray.remote(num_cpus=1)(ExpertWorker)
+    dispatcher = EpisodeDispatcher(
+        lambda: worker_class.remote(args.task, args.sim_device, args.max_steps, args.keep_failed),
+        n_workers=min(args.workers, len(todo)),
+        method="run",
+    )
+    progress = tqdm(total=total, initial=total - len(todo), unit="episode", desc=f"{args.task} expert")
+    counts = {"ok": 0, "dropped": 0}
+
+    def on_result(seed: int, recorded: RecordedEpisode) -> None:
+        parts.save(seed, recorded)
+        counts["ok" if recorded.outcome.success else "dropped"] += 1
+        progress.set_postfix(
+            success=counts["ok"], failed=counts["dropped"], restarts=dispatcher.report.restarts
+        )
+        progress.update()
+
+    try:
+        return dispatcher.run(todo, on_result)
+    finally:
+        progress.close()
+        dispatcher.shutdown()
+
+
+def _summary(
+    args: argparse.Namespace, outcomes: list[dict[str, Any]], n_kept: int, report, wall_seconds: float
+) -> dict[str, Any]:
+    n_success = sum(1 for outcome in outcomes if outcome["success"])
+    return {
+        "task": args.task,
+        "control_mode": SOURCE_CONTROL_MODE,
+        "sim_device": args.sim_device,
+        "n_episodes": len(outcomes),
+        "n_success": n_success,
+        "success_rate": n_success / len(outcomes),
+        "n_kept": n_kept,
+        "n_dropped": len(outcomes) - n_kept,
+        "worker_restarts": report.restarts if report else 0,
+        "worker_crashes": report.crashes if report else [],
+        "wall_seconds": wall_seconds,
+        "episodes": outcomes,
+    }
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

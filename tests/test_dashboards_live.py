@@ -39,8 +39,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(PROMETHEUS is None, reason=NO
 
 
 def load_file_module(path: Path):
-    spec = importlib.util.spec_from_file_location(path.stem, path)
+    spec = importlib.util.spec_from_file_location(f"deploy_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
 

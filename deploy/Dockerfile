@@ -1,0 +1,29 @@
+# syntax=docker/dockerfile:1
+# The GP2E service image: Debian 12 set up by the project's own deploy/setup.sh (system packages with
+# software Vulkan and Prometheus, the .venv with this package, the ManiSkill2 CPU path), for the Ray
+# cluster launcher (deploy/cluster/ray-cluster.yaml) and KubeRay (deploy/cluster/kuberay/).
+# Build from the repository root (BuildKit reads deploy/Dockerfile.dockerignore):
+#   docker build -f deploy/Dockerfile -t gp2e-service:latest .
+# GPU nodes need the NVIDIA container toolkit on the host; the image itself is the same for CPU and GPU.
+FROM debian:bookworm
+
+ENV DEBIAN_FRONTEND=noninteractive \
+    LANG=C.UTF-8 \
+    PYTHONUNBUFFERED=1
+
+# Not part of the project's setup but needed around it: KubeRay's health probes call wget, and the
+# cluster launcher syncs files with rsync.
+RUN apt-get update -q \
+    && apt-get install -y -q --no-install-recommends ca-certificates wget rsync \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+COPY . /app
+RUN bash deploy/setup.sh && rm -rf /root/.cache/pip /var/lib/apt/lists/*
+
+# The virtualenv first on PATH: `python` and `ray` are the project's own.
+ENV VIRTUAL_ENV=/app/.venv \
+    PATH=/app/.venv/bin:$PATH \
+    GP2E_CACHE_DIR=/root/.cache/gp2e
+
+CMD ["python", "-m", "learner.main", "--help"]

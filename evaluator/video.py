@@ -19,7 +19,12 @@ from common.envs import EnvConfig
 
 
 def env_config_for(checkpoint: Path, task: str, env_config: EnvConfig | dict[str, Any] | None) -> EnvConfig:
-    """The env the checkpoint was trained on: given, else its run's config.json, else the task's defaults."""
+    """The env the checkpoint was trained on: given, else recorded in the checkpoint, else its run's
+    config.json (older checkpoints), else the task's defaults."""
+    if env_config is None:
+        from learner.checkpoint import load_checkpoint
+
+        env_config = load_checkpoint(checkpoint).get("metadata", {}).get("env")
     if env_config is None:
         for folder in (checkpoint.parent, checkpoint.parent.parent):
             if (folder / "config.json").is_file():

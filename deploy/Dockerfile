@@ -7,9 +7,13 @@
 # GPU nodes need the NVIDIA container toolkit on the host; the image itself is the same for CPU and GPU.
 FROM debian:bookworm
 
+# The project cache (the ManiSkill2 CPU path's kernels, shaders, native builds) lives in the image at a
+# fixed path, whatever user or HOME Ray's workers later run with.
 ENV DEBIAN_FRONTEND=noninteractive \
     LANG=C.UTF-8 \
-    PYTHONUNBUFFERED=1
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    GP2E_CACHE_DIR=/opt/gp2e/cache
 
 # Not part of the project's setup but needed around it: KubeRay's health probes call wget, and the
 # cluster launcher syncs files with rsync.
@@ -19,11 +23,10 @@ RUN apt-get update -q \
 
 WORKDIR /app
 COPY . /app
-RUN bash deploy/setup.sh && rm -rf /root/.cache/pip /var/lib/apt/lists/*
+RUN bash deploy/setup.sh && rm -rf /var/lib/apt/lists/*
 
 # The virtualenv first on PATH: `python` and `ray` are the project's own.
 ENV VIRTUAL_ENV=/app/.venv \
-    PATH=/app/.venv/bin:$PATH \
-    GP2E_CACHE_DIR=/root/.cache/gp2e
+    PATH=/app/.venv/bin:$PATH
 
 CMD ["python", "-m", "learner.main", "--help"]

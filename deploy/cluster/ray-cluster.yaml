@@ -37,7 +37,6 @@ docker:
   run_options:
     - --ulimit nofile=65536:65536
     - --volume /mnt/gp2e:/data
-    - --env GP2E_CACHE_DIR=/root/.cache/gp2e
 
 # Mount the shared file system on every host before its container starts (SHARED_FS: e.g. the EFS
 # file system's DNS name followed by ":/").

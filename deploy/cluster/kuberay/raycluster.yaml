@@ -34,9 +34,6 @@ spec:
           - name: ray-head
             image: gp2e-service:latest
             workingDir: /app
-            env:
-              - name: GP2E_CACHE_DIR
-                value: /root/.cache/gp2e
             ports:
               - {containerPort: 6379, name: gcs-server}
               - {containerPort: 8265, name: dashboard}
@@ -70,9 +67,6 @@ spec:
             - name: ray-worker
               image: gp2e-service:latest
               workingDir: /app
-              env:
-                - name: GP2E_CACHE_DIR
-                  value: /root/.cache/gp2e
               ports:
                 - {containerPort: 8080, name: metrics}
               resources:
@@ -97,9 +91,6 @@ spec:
             - name: ray-worker
               image: gp2e-service:latest
               workingDir: /app
-              env:
-                - name: GP2E_CACHE_DIR
-                  value: /root/.cache/gp2e
               ports:
                 - {containerPort: 8080, name: metrics}
               resources:

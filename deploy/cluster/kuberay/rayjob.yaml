@@ -24,8 +24,6 @@ spec:
   runtimeEnvYAML: |
     working_dir: /app
     excludes: [".git", ".venv", ".cache", "runs", "data", "demos", "shards", "**/__pycache__", "*.pt", "*.h5", "*.msgpack"]
-    env_vars:
-      GP2E_CACHE_DIR: /root/.cache/gp2e
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 3600
   activeDeadlineSeconds: 259200
@@ -47,9 +45,6 @@ spec:
           - name: ray-head
             image: gp2e-service:latest
             workingDir: /app
-            env:
-            - name: GP2E_CACHE_DIR
-              value: /root/.cache/gp2e
             ports:
             - containerPort: 6379
               name: gcs-server
@@ -101,9 +96,6 @@ spec:
           - name: ray-worker
             image: gp2e-service:latest
             workingDir: /app
-            env:
-            - name: GP2E_CACHE_DIR
-              value: /root/.cache/gp2e
             ports:
             - containerPort: 8080
               name: metrics
@@ -135,9 +127,6 @@ spec:
           - name: ray-worker
             image: gp2e-service:latest
             workingDir: /app
-            env:
-            - name: GP2E_CACHE_DIR
-              value: /root/.cache/gp2e
             ports:
             - containerPort: 8080
               name: metrics

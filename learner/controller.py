@@ -250,6 +250,16 @@ class Controller:
         """Every record written so far (the lines of the decision log), oldest first."""
         return copy.deepcopy(self._history)
 
+    def stage_two_started(self, step: int) -> None:
+        """Count the stage-two budget from ``step``, where stage-two training really began.
+
+        The switch is decided on an evaluation that ran behind training; without this, the time the
+        learner spent finishing stage-one rounds would come out of stage two's budget.
+        """
+        if self._stage != 2 or self._stage_two_origin_step is None:
+            raise ValueError("stage_two_started is only meaningful right after a switch to stage two")
+        self._stage_two_origin_step = max(self._stage_two_origin_step, step)
+
     def observe(self, result: EvalResult) -> Decision:
         """Take one evaluation result and decide; the decision is logged before it is returned."""
         self._check_order(result)

@@ -92,7 +92,9 @@ def connect_ray(address: str | None, num_cpus: int | None) -> None:
     if address:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=runtime_env)
+        # The dashboard process also writes Ray's metrics service-discovery file for Prometheus.
+        ray.init(num_cpus=num_cpus, include_dashboard=True, dashboard_host="127.0.0.1",
+                 runtime_env=runtime_env)
 
 
 class Run:
@@ -252,6 +254,7 @@ class Run:
         self.trainer.load_weights(best, optimizer=not decision.reset_optimizer)
         self.trainer.set_stage(2, decision.batch_size, decision.updates_per_round, decision.reset_optimizer)
         self.state["stage_two_start"] = self.trainer.step
+        self.controller.stage_two_started(self.trainer.step)
         self.trainer.save(self.checkpoints / "latest.pt")
         self._save_state()
         print(f"[learner] stage two from v{decision.reload_version}: batch {decision.batch_size}, "
@@ -430,6 +433,10 @@ def main(argv: list[str] | None = None) -> int:
         summary = run.finish(started)
     finally:
         run.close()
+    from evaluator.report import write_report
+
+    report = write_report(run_dir)
+    print(f"[learner] report: {report['png']} and {report['markdown']}", flush=True)
     best = summary["best_success_rate"]
     best_text = "n/a" if best is None else f"{best:.2f}"
     print(f"[learner] done in {summary['wall_seconds']:.0f} s: best success {best_text} "

@@ -408,3 +408,21 @@ def test_config_loads_through_the_project_loader():
 def test_bad_config_values_name_the_key(data, key):
     with pytest.raises(ConfigError, match=key):
         from_dict(ControllerConfig, data, prefix="controller")
+
+
+def test_stage_two_budget_counts_from_where_stage_two_training_began():
+    config = ControllerConfig(force_switch_at_eval=1, stage_two_max_steps=100, min_evals=1)
+    controller = Controller(config, batch_size=256, updates_per_round=500)
+    switch = controller.observe(EvalResult(version=1, step=100, stage=1, successes=5, episodes=10))
+    assert switch.action == "switch_to_stage_two"
+    controller.stage_two_started(400)  # the learner finished stage-one rounds before switching
+    later = controller.observe(EvalResult(version=2, step=450, stage=2, successes=5, episodes=10))
+    assert later.action == "continue"
+    at_budget = controller.observe(EvalResult(version=3, step=500, stage=2, successes=5, episodes=10))
+    assert at_budget.action == "stop"
+
+
+def test_stage_two_started_outside_stage_two_is_an_error():
+    controller = Controller(ControllerConfig(), batch_size=256, updates_per_round=500)
+    with pytest.raises(ValueError, match="right after a switch"):
+        controller.stage_two_started(10)

@@ -5,14 +5,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import random
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from common.config import from_dict
 from common.data.source import BatchSource, InMemoryBatchSource
 from common.policy import GP2EConfig, PolicyConfig
 from learner.checkpoint import policy_from_checkpoint
@@ -37,6 +35,7 @@ CHECKPOINT_KEYS = {
     "action_low",
     "action_high",
     "rng",
+    "metadata",
 }
 
 

@@ -40,8 +40,12 @@ class EvalConfig:
     max_actor_restarts: int = 3
     seed_base: int = 100_000
     max_episode_steps: int | None = None
+    max_actors: int | None = None
+    """Grow the pool up to this many actors while the cluster has room (None: stay at num_actors)."""
 
     def __post_init__(self):
+        if self.max_actors is not None and self.max_actors < self.num_actors:
+            raise ValueError(f"max_actors ({self.max_actors}) must be >= num_actors ({self.num_actors})")
         for name in ("episodes", "eval_every", "num_actors"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -123,6 +127,25 @@ class Evaluator:
                                                    self.config.max_episode_steps))
                 self.deaths.append(0)
                 self._alive.append(True)
+
+    def grow_to_fit(self) -> int:
+        """Add actors while the cluster has free resources for one, up to ``max_actors``; returns how many.
+
+        Called by the learner between rounds, so a cluster that gains nodes gets more env actors.
+        """
+        limit = self.config.max_actors or self.config.num_actors
+        added = 0
+        while len(self.actors) < limit:
+            free = self._ray.available_resources()
+            needs = {"CPU": self.resources.num_cpus, "GPU": self.resources.num_gpus}
+            if any(free.get(name, 0.0) < amount for name, amount in needs.items()):
+                break
+            self.grow(1)
+            added += 1
+            time.sleep(0.5)  # let the scheduler account for the new actor before looking again
+        if added:
+            logger.info("evaluator grew by %d env actor(s) to %d", added, len(self.actors))
+        return added
 
     def submit(self, version: int, step: int, stage: int, weights: dict[str, Any],
                seeds: list[int] | None = None) -> None:

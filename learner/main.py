@@ -325,6 +325,7 @@ class Run:
                 self.submit_evaluation()
             self.trainer.save(self.checkpoints / "latest.pt")
             self._save_state()
+            self.evaluator.grow_to_fit()
             observing = time.perf_counter()
             self.observe_finished()
             self._count_eval_wait(time.perf_counter() - observing)

@@ -83,3 +83,21 @@ def test_an_actor_that_keeps_dying_fails_the_evaluation_clearly(ray_cluster):
             evaluator.wait(timeout=300)
     finally:
         evaluator.close()
+
+
+@pytest.mark.slow
+def test_pool_grows_while_the_cluster_has_room(ray_cluster):
+    spec, weights = policy_spec_and_weights()
+    config = EvalConfig(episodes=2, num_actors=1, max_actors=8, max_episode_steps=2)
+    evaluator = Evaluator(config, ENV_CONFIG, spec)
+    try:
+        ray_cluster.get(evaluator.actors[0].pid.remote())
+        free_cpus = int(ray_cluster.available_resources().get("CPU", 0))
+        added = evaluator.grow_to_fit()
+        assert added == min(7, free_cpus) and len(evaluator.actors) == 1 + added
+        assert added >= 1
+        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        (summary,) = evaluator.wait(timeout=300)
+        assert summary.episodes == 2
+    finally:
+        evaluator.close()

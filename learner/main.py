@@ -255,6 +255,11 @@ class Run:
         self.trainer.set_stage(2, decision.batch_size, decision.updates_per_round, decision.reset_optimizer)
         self.state["stage_two_start"] = self.trainer.step
         self.controller.stage_two_started(self.trainer.step)
+        from common import metrics
+
+        metrics.STAGE.set(2)
+        metrics.BATCH_SIZE.set(decision.batch_size)
+        metrics.UPDATES_PER_ROUND.set(decision.updates_per_round)
         self.trainer.save(self.checkpoints / "latest.pt")
         self._save_state()
         print(f"[learner] stage two from v{decision.reload_version}: batch {decision.batch_size}, "

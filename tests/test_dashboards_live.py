@@ -179,7 +179,7 @@ def test_every_dashboard_query_returns_series_from_a_real_run(ray_head, promethe
                "--set", "eval.eval_every=1", "--set", "eval.num_actors=2", "--set", "env.sim_device=cpu",
                "--set", "controller.force_switch_at_eval=2", "--set", "controller.patience=100",
                "--set", "controller.min_evals=100", "--set", "controller.stage_two_max_steps=60",
-               "--set", "run.max_steps=200"]
+               "--set", "run.max_steps=1000"]
     log = open(tmp_path / "learner.log", "w")
     started = time.time()
     learner = subprocess.Popen(command, cwd=REPO, env=ray_head.env, stdout=log, stderr=subprocess.STDOUT,

@@ -71,7 +71,19 @@ def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, 
     assert refused.returncode != 0
 
     run_dir = tmp_path / "job-run"
-    submit = subprocess.run(
+    for _attempt in range(10):  # the head's job agent can come up a little after its API answers
+        submit = submit_learner_job(address, env, run_dir, canary_shards)
+        if "No available agent to submit job" not in submit.stdout + submit.stderr:
+            break
+        time.sleep(3)
+    assert submit.returncode == 0, submit.stdout[-3000:] + submit.stderr[-3000:]
+    assert "succeeded" in submit.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["steps"] == 20 and summary["evaluations"] >= 1
+
+
+def submit_learner_job(address, env, run_dir, canary_shards):
+    return subprocess.run(
         [RAY, "job", "submit", "--address", address, "--working-dir", ".", "--runtime-env",
          "configs/ray_runtime_env.yaml", "--", "python", "-m", "learner.main", "--run-dir", str(run_dir),
          "--set", f"data.shards={canary_shards}", "--set", "run.max_steps=20",
@@ -79,7 +91,3 @@ def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, 
          "--set", "eval.episodes=2", "--set", "eval.max_episode_steps=5", "--set", "env.sim_device=cpu",
          "--set", "metrics.enabled=false"],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
-    assert submit.returncode == 0, submit.stdout[-3000:] + submit.stderr[-3000:]
-    assert "succeeded" in submit.stdout
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["steps"] == 20 and summary["evaluations"] >= 1

@@ -52,13 +52,19 @@ def test_help_explains_every_config_key():
 
 
 @pytest.mark.slow
-def test_end_to_end_with_a_forced_stage_switch(canary_shards, tmp_path):
+def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
+    """Scripted demos -> conversion -> training -> evaluations -> stage two -> best checkpoint."""
     run_dir = tmp_path / "run"
-    result = learner("--run-dir", str(run_dir), "--set", f"data.shards={canary_shards}", *SMALL_RUN,
+    data = [f"data.shards={tmp_path / 'shards'}", f"data.demos={tmp_path / 'demos' / 'trajectory.h5'}",
+            "data.generate_episodes=3"]
+    data_args = [arg for item in data for arg in ("--set", item)]
+    result = learner("--run-dir", str(run_dir), *data_args, *SMALL_RUN,
                      "--set", "controller.force_switch_at_eval=2",
                      "--set", "controller.stage_one_max_steps=30",
                      "--set", "controller.stage_two_max_steps=20", "--set", "run.max_steps=200")
     assert result.returncode == 0, result.stderr[-3000:]
+    manifest = json.loads((tmp_path / "shards" / "manifest.json").read_text())
+    assert manifest["n_episodes"] == 3 and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["final_stage"] == 2 and summary["stage_switch"]["at_version"] == 2
     assert summary["stopped_by_controller"]

@@ -1,0 +1,134 @@
+"""Scripted experts and ``actors.generate`` on the real simulator and a real Ray cluster.
+
+The soft-body (Fill-v0) expert is exercised end to end, generation and conversion, in test_convert.py.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from actors import generate
+from common.cli import run_cli
+
+
+def run_generate(capsys, *argv: str) -> tuple[int, str, str]:
+    code = run_cli(generate.main, list(argv))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture(scope="module")
+def pick_demos(ray_cluster, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("pick-demos")
+    code = run_cli(generate.main, ["--task", "PickCube-v0", "--episodes", "2", "--workers", "2",
+                                   "--out", str(out), "--seed", "10", "--sim-device", "cpu"])
+    assert code == 0
+    return out
+
+
+def test_demos_follow_the_official_layout(pick_demos: Path) -> None:
+    from mani_skill2.utils.io_utils import load_json
+
+    document = load_json(pick_demos / "trajectory.json")
+    assert document["env_info"] == {
+        "env_id": "PickCube-v0",
+        "max_episode_steps": 200,
+        "env_kwargs": {"obs_mode": "none", "control_mode": "pd_joint_pos"},
+    }
+    assert [e["episode_id"] for e in document["episodes"]] == [0, 1]
+    assert [e["episode_seed"] for e in document["episodes"]] == [10, 11]
+    with h5py.File(pick_demos / "trajectory.h5", "r") as h5:
+        assert sorted(h5) == ["traj_0", "traj_1"]
+        for record in document["episodes"]:
+            group = h5[f"traj_{record['episode_id']}"]
+            n_steps = record["elapsed_steps"]
+            assert group["actions"].shape == (n_steps, 8) and group["actions"].dtype == np.float32
+            assert group["env_states"].shape[0] == n_steps + 1
+            assert group["success"][-1] and record["info"]["success"]
+    report = json.loads((pick_demos / "generation.json").read_text())
+    assert (report["n_episodes"], report["n_success"], report["n_dropped"]) == (2, 2, 0)
+    assert not (pick_demos / generate.PARTS_DIR).exists()
+
+
+def test_maniskill2_replay_tool_reproduces_every_demo(pick_demos: Path, tmp_path: Path) -> None:
+    """ManiSkill2's own replay_trajectory replays the actions and keeps only episodes that succeed."""
+    import shutil
+
+    from mani_skill2.trajectory import replay_trajectory
+
+    from common.envs import cpu_path
+
+    cpu_path.configure_rendering()
+    for name in ("trajectory.h5", "trajectory.json"):
+        shutil.copy(pick_demos / name, tmp_path / name)
+    replay_trajectory.main(replay_trajectory.parse_args(
+        ["--traj-path", str(tmp_path / "trajectory.h5"), "--save-traj"]
+    ))
+    with h5py.File(tmp_path / "trajectory.none.pd_joint_pos.h5", "r") as replayed:
+        assert len(replayed) == 2
+
+
+def test_same_seeds_give_the_same_demos_with_any_worker_count(pick_demos: Path, tmp_path: Path) -> None:
+    code = run_cli(generate.main, ["--task", "PickCube-v0", "--episodes", "2", "--workers", "1",
+                                   "--out", str(tmp_path), "--seed", "10", "--sim-device", "cpu"])
+    assert code == 0
+    with h5py.File(pick_demos / "trajectory.h5", "r") as two, h5py.File(tmp_path / "trajectory.h5") as one:
+        for name in ("traj_0", "traj_1"):
+            np.testing.assert_array_equal(two[name]["actions"][()], one[name]["actions"][()])
+
+
+def test_failed_episodes_are_dropped_and_counted(ray_cluster, tmp_path: Path, capsys) -> None:
+    code, out, err = run_generate(capsys, "--task", "PickCube-v0", "--episodes", "2", "--workers", "2",
+                                  "--out", str(tmp_path / "none"), "--max-steps", "5", "--sim-device", "cpu")
+    assert code == 1
+    assert "expert success 0/2" in out and "dropped 2" in out and "no success within 5 steps" in out
+    assert "no episode was kept" in err
+    assert not (tmp_path / "none" / "trajectory.h5").exists()
+    report = json.loads((tmp_path / "none" / "generation.json").read_text())
+    assert [e["reason"] for e in report["episodes"]] == ["no success within 5 steps"] * 2
+
+    code, out, _ = run_generate(capsys, "--task", "PickCube-v0", "--episodes", "1", "--workers", "1",
+                                "--out", str(tmp_path / "kept"), "--max-steps", "5", "--keep-failed",
+                                "--sim-device", "cpu")
+    assert code == 0 and "kept 1" in out
+    with h5py.File(tmp_path / "kept" / "trajectory.h5", "r") as h5:
+        assert h5["traj_0"]["actions"].shape == (5, 8) and not h5["traj_0"]["success"][-1]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--task", "Hang-v0", "--out", "OUT"], "no scripted expert; experts exist for PickCube-v0, Fill-v0"),
+        (["--task", "PickCube-v0", "--episodes", "0", "--out", "OUT"], "--episodes must be at least 1"),
+        (["--task", "PickCube-v0", "--workers", "0", "--out", "OUT"], "--workers must be at least 1"),
+        (["--task", "PickCube-v0", "--max-steps", "0", "--out", "OUT"], "--max-steps must be at least 1"),
+    ],
+)
+def test_bad_arguments_give_one_line_errors(argv, message, tmp_path: Path, capsys) -> None:
+    argv = [str(tmp_path / "out") if arg == "OUT" else arg for arg in argv]
+    code, _, err = run_generate(capsys, *argv)
+    assert code == 2
+    assert err.startswith("error: ") and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_existing_demos_are_not_overwritten(pick_demos: Path, capsys) -> None:
+    before = (pick_demos / "trajectory.h5").read_bytes()
+    code, _, err = run_generate(capsys, "--task", "PickCube-v0", "--out", str(pick_demos))
+    assert code == 2 and "already holds trajectory.h5" in err
+    assert (pick_demos / "trajectory.h5").read_bytes() == before
+
+
+def test_help_explains_the_command(capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        generate.main(["--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for phrase in ("--task", "--episodes", "--workers", "--out", "--seed", "--sim-device", "RAY_ADDRESS",
+                   "pd_joint_pos", "actors.convert"):
+        assert phrase in text

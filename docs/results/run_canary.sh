@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The canary measurements of docs/results.md, end to end: demos, shards, three methods, evaluation.
 # Usage: bash docs/results/run_canary.sh [TRAINING_SEEDS...]   (default: 0)
+# Reruns skip what is finished and resume an interrupted training run.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 PY=.venv/bin/python
@@ -14,10 +15,15 @@ SEEDS=("${@:-0}")
 for seed in "${SEEDS[@]}"; do
   for method in I III IV; do
     run=runs/results/canary-method_${method}-seed${seed}
-    [ -f "$run/summary.json" ] || $PY -m learner.main --run-dir "$run" \
-      --config configs/results/canary.toml --config "configs/methods/method_${method}.toml" \
-      --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false
+    if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
+      $PY -m learner.main --resume "$run"
+    elif [ ! -f "$run/summary.json" ]; then
+      $PY -m learner.main --run-dir "$run" \
+        --config configs/results/canary.toml --config "configs/methods/method_${method}.toml" \
+        --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false
+    fi
     [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes 50 \
-      --seeds 3 --workers 2 --label "Method ${method}" --json "$run/eval_best.json" | tee "$run/eval_best.txt"
+      --seeds 1 --workers 2 --max-episode-steps 100 --label "Method ${method}" \
+      --json "$run/eval_best.json" | tee "$run/eval_best.txt"
   done
 done

@@ -181,15 +181,17 @@ class ConversionWorker:
 
     def convert(self, episode: Episode) -> ConvertedEpisode:
         started = time.perf_counter()
-        first_obs = self._restore(self.env, episode)
+        self._restore(self.env, episode)
+        first_obs = self.env.observe()
         recorder = _StepRecorder(self.env, first_obs)
         if self.twin is not None:
             self._restore(self.twin, episode)
         n_clipped = self._replay(recorder, episode.actions)
         success = bool(recorder.success and recorder.success[-1]) and not recorder.crashed
         reason = "" if success else _failure_reason(recorder, episode)
+        keep = success and recorder.observations  # an excluded episode's clouds are not sent back
         obs = {key: np.stack([o[key] for o in recorder.observations]) for key in ("xyz", "rgb", "state")} \
-            if recorder.observations else {}
+            if keep else {}
         return ConvertedEpisode(
             episode_id=episode.episode_id,
             success=success,
@@ -217,14 +219,13 @@ class ConversionWorker:
         env.step(np.zeros(env.action_space.shape, dtype=np.float32))
 
     @staticmethod
-    def _restore(env, episode: Episode) -> dict[str, np.ndarray] | None:
+    def _restore(env, episode: Episode) -> None:
         """Reset with the episode's seed, then put the recorded initial state back exactly."""
         seed, options = episode.reset_args()
         env.reset(seed=seed, options=options)
         base = env.unwrapped
         base.set_state(np.asarray(episode.initial_state))
         base.agent.controller.reset()
-        return env.observe() if hasattr(env, "observe") else None
 
     def _replay(self, recorder: _StepRecorder, actions: np.ndarray) -> int:
         """Step the target env through the converted actions; returns how many steps were clipped."""
@@ -405,7 +406,10 @@ def _run(demos, plan, source, todo, writer, workers, address, transitions_per_sh
     from tqdm import tqdm
 
     connect_ray(address, num_cpus=workers)
-    worker_class = ray.remote(num_cpus=1)(ConversionWorker)
+    # Workers are the unit of parallelism: one software-rendering thread each (lavapipe would start one
+    # per core in every worker; one thread gave 1.45x the throughput per worker on a loaded 2-core box).
+    threads = {"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
+    worker_class = ray.remote(num_cpus=1, runtime_env={"env_vars": threads})(ConversionWorker)
     dispatcher = EpisodeDispatcher(lambda: worker_class.remote(plan), n_workers=min(workers, len(todo)),
                                    method="convert")
     out_dir = summary.out_dir

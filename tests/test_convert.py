@@ -223,3 +223,13 @@ def test_fill_expert_demo_converts_from_its_initial_state(ray_cluster, tmp_path:
     summary = convert(demos, tmp_path / "shards", workers=2, task="Fill-v0", sim_device="cpu", progress=False)
     assert (summary.n_converted, summary.n_excluded, summary.n_clipped_steps) == (1, 0, 0)
     check_against_source(demos, tmp_path / "shards", arm_joints=7)
+
+
+def test_help_explains_the_command(capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        convert_cli.main(["--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for phrase in ("--demos", "--out", "--workers", "--task", "--n-points", "--frame", "--control-mode",
+                   "--address", "RAY_ADDRESS", "resume"):
+        assert phrase in text

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from common.cli import run_cli
+from common.jsonl import read_jsonl
 from evaluator.stats import format_table
 
 FIGURE_SIZE_INCHES = (10.0, 8.0)
@@ -26,19 +27,6 @@ STAGE_COLOURS = {1: "tab:blue", 2: "tab:green"}
 PEAK_LABEL = "peak"
 BEST_LABEL = "chosen checkpoint"
 SWITCH_LABEL = "stage switch"
-
-
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """Records of a JSON-lines log; a torn last line (a run killed mid-write) is left out."""
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return records
 
 
 @dataclass

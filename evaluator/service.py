@@ -295,17 +295,3 @@ def summarise(job: _Pending) -> EvaluationSummary:
         episodes_per_second=len(results) / wall if wall > 0 else 0.0, actor_deaths=job.deaths,
         results=results,
     )
-
-
-def read_history(path: str | Path) -> list[dict[str, Any]]:
-    """The eval records of a run, oldest first; a torn last line (crash mid-write) is ignored."""
-    path = Path(path)
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return records

@@ -153,26 +153,19 @@ class Run:
 
     def drop_rounds_after_checkpoint(self) -> None:
         """Rounds logged after the last checkpoint are trained again on resume: drop their records."""
+        from common.jsonl import read_jsonl
+
         path = self.run_dir / "train.jsonl"
-        if not path.is_file():
-            return
-        kept = []
-        for line in path.read_text().splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                break
-            if record["step"] <= self.trainer.step:
-                kept.append(line)
+        kept = [record for record in read_jsonl(path) if record["step"] <= self.trainer.step]
         partial = path.with_suffix(".jsonl.partial")
-        partial.write_text("".join(f"{line}\n" for line in kept))
+        partial.write_text("".join(json.dumps(record) + "\n" for record in kept))
         os.replace(partial, path)
 
     def resubmit_unfinished(self) -> None:
         """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones."""
-        from evaluator.service import read_history
+        from common.jsonl import read_jsonl
 
-        finished = {record["version"]: record for record in read_history(self.run_dir / "eval.jsonl")}
+        finished = {record["version"]: record for record in read_jsonl(self.run_dir / "eval.jsonl")}
         observed = {record["result"]["version"] for record in self.controller.history}
         for version in sorted(self.state["submitted"]):
             if version in observed:

@@ -9,8 +9,9 @@ import pytest
 
 from actors.env_actor import state_dict_to_numpy
 from common.config import to_dict
+from common.jsonl import read_jsonl
 from common.policy import PolicyConfig, build_policy
-from evaluator.service import EvalConfig, Evaluator, EvaluatorError, read_history
+from evaluator.service import EvalConfig, Evaluator, EvaluatorError
 
 PICKCUBE_STATE_DIM = 27  # qpos 9, qvel 9, base, tcp and goal positions 3 each
 ENV_CONFIG = {"task": "PickCube-v0", "sim_device": "cpu", "n_points": 64}
@@ -44,7 +45,7 @@ def test_every_seed_once_per_version_and_history_written(ray_cluster, tmp_path):
         assert seeds_of(summary) == [50, 51, 52, 53]
         assert all(result["steps"] == 3 for result in summary.results)
         assert 0.0 <= summary.ci_low <= summary.success_rate <= summary.ci_high <= 1.0
-    history = read_history(tmp_path / "eval.jsonl")
+    history = read_jsonl(tmp_path / "eval.jsonl")
     assert sorted(record["version"] for record in history) == [1, 2]
     assert json.loads((tmp_path / "eval.jsonl").read_text().splitlines()[0])["episodes"] == 4
 

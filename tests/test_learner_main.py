@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from common.jsonl import read_jsonl
+
 REPO = Path(__file__).resolve().parents[1]
 SMALL_RUN = [
     "--set", "run.torch_threads=1", "--set", "trainer.updates_per_round=10", "--set", "trainer.batch_size=16",
@@ -22,10 +24,6 @@ SMALL_RUN = [
 def learner(*args, timeout=900, **kwargs):
     return subprocess.run([sys.executable, "-m", "learner.main", *args], cwd=REPO, capture_output=True,
                           text=True, timeout=timeout, **kwargs)
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines()]
 
 
 @pytest.mark.parametrize("override, key", [

@@ -6,9 +6,11 @@ import sys
 from collections.abc import Callable
 
 from common.config import ConfigError
+from common.data.demos import DemoError
+from common.data.shards import ShardError
 from common.envs.errors import EnvError
 
-USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, EnvError, FileNotFoundError)
+USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, EnvError, DemoError, ShardError, FileNotFoundError)
 USAGE_EXIT_CODE = 2
 
 

@@ -32,6 +32,9 @@ def ensure_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: in
     demo_path = Path(demos)
     address = ["--address", ray_address] if ray_address else []
     if not demo_path.is_file():
+        if demo_path.name != "trajectory.h5":
+            raise ConfigError(f"data.demos: {demo_path} must be named trajectory.h5 (what actors.generate "
+                              "writes) to be generated; point it at DIR/trajectory.h5")
         if generate_episodes <= 0:
             raise ConfigError(f"data.shards: {shard_dir} has no manifest.json and data.demos {demo_path} "
                               "does not exist; convert demos first or set data.generate_episodes > 0")

@@ -73,8 +73,8 @@ def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, 
     run_dir = tmp_path / "job-run"
     for _attempt in range(10):  # the head's job agent can come up a little after its API answers
         submit = submit_learner_job(address, env, run_dir, canary_shards)
-        if "No available agent to submit job" not in submit.stdout + submit.stderr:
-            break
+        if submit.returncode == 0 or "submitted successfully" in submit.stdout:
+            break  # a job that was accepted is never resubmitted: its result is the test's
         time.sleep(3)
     assert submit.returncode == 0, submit.stdout[-3000:] + submit.stderr[-3000:]
     assert "succeeded" in submit.stdout

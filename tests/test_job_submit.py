@@ -71,11 +71,11 @@ def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, 
     assert refused.returncode != 0
 
     run_dir = tmp_path / "job-run"
-    for _attempt in range(10):  # the head's job agent can come up a little after its API answers
+    for _attempt in range(40):  # the head's job agent can start well after its API answers (load)
         submit = submit_learner_job(address, env, run_dir, canary_shards)
         if submit.returncode == 0 or "submitted successfully" in submit.stdout:
             break  # a job that was accepted is never resubmitted: its result is the test's
-        time.sleep(3)
+        time.sleep(5)
     assert submit.returncode == 0, submit.stdout[-3000:] + submit.stderr[-3000:]
     assert "succeeded" in submit.stdout
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -22,10 +22,13 @@ from common.envs.errors import EnvError
 DEFAULT_MAX_ATTEMPTS = 3
 
 
-def connect_ray(address: str | None, num_cpus: int | None = None) -> None:
+def connect_ray(address: str | None, num_cpus: int | None = None, dashboard: bool = False,
+                log_to_driver: bool = False) -> None:
     """Join ``address`` (or $RAY_ADDRESS), else start a local Ray; token authentication stays on.
 
-    Reuses a Ray already initialised in this process (tests, a caller that connected itself).
+    Reuses a Ray already initialised in this process (tests, a caller that connected itself). A local
+    Ray started with ``dashboard`` serves it on 127.0.0.1; its dashboard process also writes Ray's
+    metrics service-discovery file for Prometheus.
     """
     import ray
 
@@ -35,9 +38,10 @@ def connect_ray(address: str | None, num_cpus: int | None = None) -> None:
     cache = os.environ.get("GP2E_CACHE_DIR")
     runtime_env = {"env_vars": {"GP2E_CACHE_DIR": cache}} if cache else None
     if address:
-        ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
+        ray.init(address=address, runtime_env=runtime_env, log_to_driver=log_to_driver)
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=runtime_env, log_to_driver=False)
+        ray.init(num_cpus=num_cpus, include_dashboard=dashboard, dashboard_host="127.0.0.1",
+                 runtime_env=runtime_env, log_to_driver=log_to_driver)
 
 
 class WorkerStartError(EnvError):

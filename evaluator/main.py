@@ -66,10 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1 or args.seeds < 1 or args.workers < 1:
         raise ConfigError("--episodes, --seeds and --workers must be at least 1")
     from actors.env_actor import state_dict_to_numpy
+    from actors.ray_work import connect_ray
     from evaluator.service import EvalConfig, Evaluator
     from evaluator.stats import format_mean_std, format_table
     from learner.checkpoint import load_checkpoint
-    from learner.main import connect_ray
 
     payloads = []
     for path in args.checkpoint:
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"checkpoint {path} does not exist")
         payloads.append(load_checkpoint(path))
     env = env_for(payloads[0], args.task, args.sim_device, args.level_dir)
-    connect_ray(args.address, None)
+    connect_ray(args.address, dashboard=True, log_to_driver=True)
     spec = {key: payloads[0][key] for key in ("state_dim", "action_low", "action_high")}
     spec["policy_config"] = payloads[0]["policy_config"]
     config = EvalConfig(episodes=args.episodes, num_actors=args.workers,

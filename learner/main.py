@@ -81,22 +81,6 @@ def _torch_device(requested: str) -> str:
     return requested
 
 
-def connect_ray(address: str | None, num_cpus: int | None) -> None:
-    """Join the given cluster, else start a local one; Ray's token authentication stays on."""
-    import ray
-
-    if ray.is_initialized():
-        return
-    runtime_env = {"env_vars": {"GP2E_CACHE_DIR": os.environ["GP2E_CACHE_DIR"]}} \
-        if "GP2E_CACHE_DIR" in os.environ else None
-    if address:
-        ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
-    else:
-        # The dashboard process also writes Ray's metrics service-discovery file for Prometheus.
-        ray.init(num_cpus=num_cpus, include_dashboard=True, dashboard_host="127.0.0.1",
-                 runtime_env=runtime_env)
-
-
 class Run:
     """One training run: its directory, trainer, evaluator and controller, and the loop tying them."""
 
@@ -408,7 +392,9 @@ def main(argv: list[str] | None = None) -> int:
 
     ensure_shards(config.env, config.data.shards, config.data.demos, config.data.generate_episodes,
                   config.data.workers, address)
-    connect_ray(address, config.ray.num_cpus)
+    from actors.ray_work import connect_ray
+
+    connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)
     started = time.perf_counter()
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,8 @@ shards, starts the evaluator with its env actor pool, and runs the training loop
 ``eval.eval_every`` rounds it hands a weights version to the evaluator and carries on training; the
 controller reads finished evaluations and decides when stage two starts (reload the best checkpoint,
 batch x 0.8, updates per round x 0.9) and when the run stops. The run ends with the best checkpoint
-over both stages (``best.pt``) and ``summary.json`` in the run directory.
+over both stages (``best.pt``) and ``summary.json`` in the run directory. Ctrl-C or SIGTERM stops it
+after the current round with the same artifacts; ``--resume`` continues it.
 """
 
 from __future__ import annotations
@@ -16,17 +17,20 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from common.cli import run_cli
-from common.config import ConfigError, from_dict
+from common.config import ConfigError, apply_overrides, from_dict
 from learner.config import RunConfig, describe_keys, load_run_config
 
 logger = logging.getLogger("learner")
 CONFIG_FILE = "config.json"
+RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
+                  "eval.num_actors", "eval.max_actors")
 TRIGGER_WORDS = (("forced", "forced"), ("step budget", "step_budget"),
                  ("drop past the peak", "drop_past_peak"), ("plateau", "plateau"),
                  ("late stage-one", "late_result"))
@@ -65,7 +69,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config key, e.g. --set trainer.batch_size=64 (repeatable)")
     parser.add_argument("--resume", metavar="RUN_DIR",
-                        help="continue a crashed or stopped run from its last checkpoint and history")
+                        help="continue a crashed or stopped run from its last checkpoint and history; "
+                        "--set may extend its budgets: " + ", ".join(RESUMABLE_KEYS))
     parser.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     parser.add_argument("--run-dir", help="exact run directory (default: run.out_dir/run.name-TIMESTAMP)")
     return parser.parse_args(argv)
@@ -121,6 +126,14 @@ class Run:
         self.eval_wait_seconds = 0.0
         self.training_seconds = 0.0
         self.metrics_endpoint: str | None = None
+        self.stop_signal: str | None = None
+
+    def request_stop(self, signum: int, _frame) -> None:
+        """First Ctrl-C / SIGTERM: stop after the current round; a second one interrupts at once."""
+        self.stop_signal = signal.Signals(signum).name
+        print(f"[learner] {self.stop_signal}: stopping after this round (again to interrupt now)", flush=True)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     def _load_state(self) -> dict[str, Any]:
         if self.state_path.is_file():
@@ -286,7 +299,7 @@ class Run:
         At a stage's budget the learner waits for the outstanding evaluations: the controller may
         still switch to stage two on them, and then training goes on.
         """
-        while not self.controller.stopped:
+        while not self.controller.stopped and self.stop_signal is None:
             if self.budget_reached():
                 if self.state.get("last_submitted_step") != self.trainer.step:
                     self.submit_evaluation(force=True)
@@ -335,6 +348,7 @@ class Run:
             "steps": self.trainer.step,
             "final_stage": self.trainer.stage,
             "stopped_by_controller": self.controller.stopped,
+            "stopped_by_signal": self.stop_signal,
             "best": dataclasses.asdict(best) if best else None,
             "best_success_rate": best.success_rate if best else None,
             "best_checkpoint": str(best_path.relative_to(self.run_dir)) if best_path else None,
@@ -350,9 +364,7 @@ class Run:
             "metrics_endpoint": self.metrics_endpoint,
             "wall_seconds": time.perf_counter() - started,
         }
-        partial = self.run_dir / "summary.json.partial"
-        partial.write_text(json.dumps(summary, indent=1))
-        os.replace(partial, self.run_dir / "summary.json")
+        write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=1))
         return summary
 
     def close(self) -> None:
@@ -360,6 +372,29 @@ class Run:
         close = getattr(self.source, "close", None)
         if close:
             close()
+
+
+def resumed_config(run_dir: Path, files: list[str], overrides: list[str]) -> RunConfig:
+    """The run's own config; ``--set`` may change only its budgets and actor counts, which is what a
+    longer or wider continuation needs (anything else would make the checkpoint mean something else)."""
+    if files:
+        raise ConfigError("--config cannot be combined with --resume; the run keeps its own config")
+    for override in overrides:
+        key = override.split("=", 1)[0].strip()
+        if key not in RESUMABLE_KEYS:
+            raise ConfigError(f"--resume: {key} cannot change in a resumed run; "
+                              f"only {', '.join(RESUMABLE_KEYS)} can")
+    saved = json.loads((run_dir / CONFIG_FILE).read_text())
+    config = from_dict(RunConfig, apply_overrides(saved, overrides))
+    if overrides:
+        write_atomically(run_dir / CONFIG_FILE, json.dumps(dataclasses.asdict(config), indent=1))
+    return config
+
+
+def write_atomically(path: Path, text: str) -> None:
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text)
+    os.replace(partial, path)
 
 
 def new_run_dir(config: RunConfig, explicit: str | None) -> Path:
@@ -379,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         run_dir = Path(args.resume)
         if not (run_dir / CONFIG_FILE).is_file():
             raise ConfigError(f"--resume {run_dir}: no {CONFIG_FILE} there; is this a run directory?")
-        config = from_dict(RunConfig, json.loads((run_dir / CONFIG_FILE).read_text()))
+        config = resumed_config(run_dir, args.config, args.overrides)
     else:
         config = load_run_config(args.config, args.overrides)
         run_dir = new_run_dir(config, args.run_dir)
@@ -400,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     try:
         if not args.resume:
-            (run_dir / CONFIG_FILE).write_text(json.dumps(dataclasses.asdict(config), indent=1))
+            write_atomically(run_dir / CONFIG_FILE, json.dumps(dataclasses.asdict(config), indent=1))
         run = Run(config, run_dir, resume=bool(args.resume))
     except ConfigError:
         if created:
@@ -410,6 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
         print(f"[learner] metrics: {run.metrics_endpoint}", flush=True)
     print(f"[learner] run directory: {run_dir}", flush=True)
+    for stop_signal in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop_signal, run.request_stop)
     try:
         if args.resume:
             run.drop_rounds_after_checkpoint()

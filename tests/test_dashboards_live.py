@@ -3,8 +3,8 @@
 A Ray head (token auth on, its dashboard on 127.0.0.1 so that it writes the service-discovery file) is
 started in a temp dir; Debian's Prometheus scrapes the learner's endpoint and Ray's targets through
 the config that deploy/prometheus/render.py writes (bearer token included); a short learner run with
-a forced stage switch trains and evaluates on the cluster. Every PromQL expression of every panel
-and annotation must return at least one series while the run is alive, and every metric it names
+a forced stage switch trains and evaluates on the cluster until every PromQL expression of every panel
+and annotation has returned a series (then SIGTERM stops it cleanly); every metric the panels name
 must be among those actually scraped. Set GP2E_DASHBOARD_PNG=PATH to keep the snapshot picture.
 """
 
@@ -12,10 +12,8 @@ import importlib.util
 import json
 import os
 import re
-import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -23,11 +21,11 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
-from contextlib import closing
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from private_ray import free_port, head_command, stop_group, token_auth_env
 
 REPO = Path(__file__).resolve().parents[1]
 DASHBOARD_DIR = REPO / "deploy" / "grafana" / "dashboards"
@@ -44,12 +42,6 @@ def load_file_module(path: Path):
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
-
-
-def free_port() -> int:
-    with closing(socket.socket()) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def dashboard_queries() -> list[tuple[str, str, str]]:
@@ -78,31 +70,15 @@ def wait_for(condition, timeout: float, what: str, interval: float = 0.5) -> Non
     pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def stop_group(process: subprocess.Popen, grace: float = 60.0) -> None:
-    """End a process we started and its children (it leads its own session)."""
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-
-
 @pytest.fixture
 def ray_head():
     """A one-node Ray cluster with token auth, in its own temp dir and on free ports."""
     root = Path(tempfile.mkdtemp(prefix="gp2e-ray-"))
-    token = root / "auth_token"
-    token.write_text(secrets.token_hex(32))
-    env = dict(os.environ, RAY_AUTH_TOKEN_PATH=str(token))
+    env = token_auth_env(root)
+    token = Path(env["RAY_AUTH_TOKEN_PATH"])
     gcs_port = free_port()
     temp_dir = root / "ray"
-    command = [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", "--num-cpus=2",
-               "--node-ip-address=127.0.0.1", f"--port={gcs_port}", "--dashboard-host=127.0.0.1",
-               f"--dashboard-port={free_port()}", f"--metrics-export-port={free_port()}",
-               f"--dashboard-agent-listen-port={free_port()}", f"--dashboard-agent-grpc-port={free_port()}",
-               f"--ray-client-server-port={free_port()}", f"--temp-dir={temp_dir}", "--disable-usage-stats"]
+    command = head_command(temp_dir, 2, gcs_port, free_port())
     log = open(root / "head.log", "w")
     process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     sd_file = temp_dir / "prom_metrics_service_discovery.json"
@@ -178,8 +154,7 @@ def test_every_dashboard_query_returns_series_from_a_real_run(ray_head, promethe
                "--set", "eval.max_episode_steps=8",
                "--set", "eval.eval_every=1", "--set", "eval.num_actors=2", "--set", "env.sim_device=cpu",
                "--set", "controller.force_switch_at_eval=2", "--set", "controller.patience=100",
-               "--set", "controller.min_evals=100", "--set", "controller.stage_two_max_steps=60",
-               "--set", "run.max_steps=1000"]
+               "--set", "controller.min_evals=100", "--set", "run.max_steps=100000"]
     log = open(tmp_path / "learner.log", "w")
     started = time.time()
     learner = subprocess.Popen(command, cwd=REPO, env=ray_head.env, stdout=log, stderr=subprocess.STDOUT,
@@ -197,13 +172,16 @@ def test_every_dashboard_query_returns_series_from_a_real_run(ray_head, promethe
                     pending.discard(expr)
             time.sleep(2)
         scraped = set(http_json(f"{url}/api/v1/label/__name__/values")["data"])
-        learner.wait(timeout=max(1.0, deadline - time.monotonic()))
         ended = time.time()
+        if learner.poll() is None:
+            os.kill(learner.pid, signal.SIGTERM)  # the run would go on: stop it the way a user does
+        learner.wait(timeout=120)
     finally:
         stop_group(learner, grace=30)
         log.close()
     learner_log = (tmp_path / "learner.log").read_text()
     assert learner.returncode == 0, learner_log[-3000:]
+    assert json.loads((run_dir / "summary.json").read_text())["stopped_by_signal"] == "SIGTERM"
     assert any(job == "ray" for job, _ in health), f"no Ray targets from the service-discovery file: {health}"
     assert all(state == "up" for (job, _), state in health.items() if job == "gp2e-learner"), health
     ray_node_up = [state for (job, _), state in health.items() if job == "ray"]

@@ -1,49 +1,32 @@
 """``ray job submit -- python -m learner.main`` against a Ray head started here with token auth."""
 
 import json
-import os
-import secrets
 import shutil
-import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import pytest
+from private_ray import RAY, free_port, head_command, stop_group, token_auth_env
 
 REPO = Path(__file__).resolve().parents[1]
-RAY = str(Path(sys.executable).with_name("ray"))
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 @pytest.fixture
-def token_auth_head(tmp_path):
-    """A separate Ray head with its own token; stopped by this fixture (not `ray stop`, which would stop
-    every Ray cluster on the machine)."""
-    token = tmp_path / "auth_token"
-    token.write_text(secrets.token_hex(32))
-    venv_bin = str(Path(sys.executable).parent)  # the job's `python` must be the project's
-    env = {**os.environ, "RAY_AUTH_TOKEN_PATH": str(token), "RAY_AUTH_MODE": "token",
-           "PATH": os.pathsep.join([venv_bin, os.environ.get("PATH", "")])}
+def token_auth_head():
+    """A separate Ray head with its own token and ports, stopped by this fixture."""
+    root = Path(tempfile.mkdtemp(prefix="gp2e-ray-"))  # short: Ray's socket paths must fit in 107 bytes
+    env = token_auth_env(root)
     dashboard_port = free_port()
-    ray_temp = tempfile.mkdtemp(prefix="gp2e-ray-")  # short: Ray's socket paths must fit in 107 bytes
-    head = subprocess.Popen(
-        [RAY, "start", "--head", "--block", "--num-cpus=3", f"--port={free_port()}",
-         "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard_port}", "--include-dashboard=true",
-         f"--temp-dir={ray_temp}"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    log = open(root / "head.log", "w")
+    head = subprocess.Popen(head_command(root / "ray", 3, free_port(), dashboard_port), env=env, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
     address = f"http://127.0.0.1:{dashboard_port}"
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
+            assert head.poll() is None, (root / "head.log").read_text()[-3000:]
             probe = subprocess.run([RAY, "job", "list", "--address", address], env=env, capture_output=True)
             if probe.returncode == 0:
                 break
@@ -52,13 +35,9 @@ def token_auth_head(tmp_path):
             pytest.fail("the token-auth Ray head did not come up")
         yield address, env
     finally:
-        os.killpg(head.pid, signal.SIGTERM)
-        try:
-            head.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            os.killpg(head.pid, signal.SIGKILL)
-            head.wait()
-        shutil.rmtree(ray_temp, ignore_errors=True)
+        stop_group(head)
+        log.close()
+        shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.mark.slow
@@ -71,7 +50,7 @@ def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, 
     assert refused.returncode != 0
 
     run_dir = tmp_path / "job-run"
-    for _attempt in range(40):  # the head's job agent can start well after its API answers (load)
+    for _attempt in range(24):  # the head's job agent can start well after its API answers (load)
         submit = submit_learner_job(address, env, run_dir, canary_shards)
         if submit.returncode == 0 or "submitted successfully" in submit.stdout:
             break  # a job that was accepted is never resubmitted: its result is the test's

@@ -119,3 +119,44 @@ def test_killed_driver_resumes_without_gaps(canary_shards, tmp_path):
     versions = [record["result"]["version"] for record in read_jsonl(run_dir / "controller.jsonl")]
     assert versions == sorted(set(versions)) and versions[0] == 1
     assert json.loads((run_dir / "summary.json").read_text())["steps"] == 80
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_path):
+    run_dir = tmp_path / "run"
+    args = ["--run-dir", str(run_dir), "--set", f"data.shards={canary_shards}", *SMALL_RUN,
+            "--set", "run.max_steps=100000", "--set", "controller.patience=100",
+            "--set", "controller.min_evals=100"]
+    log_path = tmp_path / "learner.log"
+    with open(log_path, "w") as log:
+        process = subprocess.Popen([sys.executable, "-m", "learner.main", *args], cwd=REPO, stdout=log,
+                                   stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 600
+        while not (run_dir / "controller.jsonl").is_file() or not read_jsonl(run_dir / "controller.jsonl"):
+            assert time.monotonic() < deadline, "the run never finished an evaluation"
+            assert process.poll() is None, log_path.read_text()[-3000:]
+            time.sleep(0.5)
+        os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends: the whole group
+        process.wait(timeout=300)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    output = log_path.read_text()
+    assert process.returncode == 0, output[-3000:]
+    assert "SIGINT: stopping after this round" in output
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["stopped_by_signal"] == "SIGINT" and summary["best_checkpoint"] == "best.pt"
+    assert (run_dir / "best.pt").is_file()
+    stopped_at = summary["steps"]
+
+    refused = learner("--resume", str(run_dir), "--set", "trainer.batch_size=8")
+    assert refused.returncode == 2 and "trainer.batch_size cannot change in a resumed run" in refused.stderr
+
+    resumed = learner("--resume", str(run_dir), "--set", f"run.max_steps={stopped_at + 20}", timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    assert steps == list(range(10, stopped_at + 21, 10))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["steps"] == stopped_at + 20 and summary["stopped_by_signal"] is None

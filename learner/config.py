@@ -87,7 +87,7 @@ def _quickstart_trainer() -> TrainerConfig:
 
 
 def _quickstart_controller() -> ControllerConfig:
-    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_one_max_steps=900,
+    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_one_max_steps=600,
                             stage_two_max_steps=600)
 
 

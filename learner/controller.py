@@ -16,7 +16,9 @@ Rules, per stage:
 * The noise band between two estimates is ``noise_z`` times their combined standard error,
   sqrt(se_a² + se_b²), each error taken after adding one success and one failure (Agresti-Caffo), so
   it never collapses to zero at 0/n or n/n or for a handful of episodes.
-* No plateau or drop decision before ``min_evals`` evaluations in the stage (counting still runs).
+* No plateau or drop decision before ``min_evals`` evaluations in the stage (counting still runs), nor
+  while the best success rate is not above ``min_peak_success``: a curve flat at zero is a policy
+  that has not started to learn, not one past its peak (budgets still end the stage).
 
 Stage two starts with its peak at the reloaded stage-one best, not empty: the stage begins from those
 weights, so its question is whether it beats them. An empty peak would make the first, possibly
@@ -66,6 +68,8 @@ class ControllerConfig:
     """Width of the noise band in combined standard errors."""
     min_evals: int = 3
     """Evaluations in a stage before a plateau or drop may end it."""
+    min_peak_success: float = 0.0
+    """A plateau or drop may end a stage only once the best success rate is above this."""
     batch_scale: float = 0.8
     """Stage-two batch size = stage-one batch size × this (paper: 0.8)."""
     updates_scale: float = 0.9
@@ -94,6 +98,8 @@ class ControllerConfig:
         for name, value in optional_positive.items():
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be at least 1 when given, got {value}")
+        if not 0.0 <= self.min_peak_success < 1.0:
+            raise ValueError(f"min_peak_success must lie in [0, 1), got {self.min_peak_success}")
         if not 0.0 <= self.margin < 1.0:
             raise ValueError(f"margin must lie in [0, 1), got {self.margin}")
         if self.noise_z < 0.0:
@@ -335,6 +341,9 @@ class Controller:
         if trigger is None:
             if self._evals_in_stage < config.min_evals:
                 progress += f"; decisions wait for {config.min_evals} evaluations in this stage"
+            elif not self._learning_started():
+                progress += (f"; no plateau or drop while the best success is not above "
+                             f"min_peak_success {config.min_peak_success:.2f}")
             return Decision("continue", f"stage {self._stage}: {progress}"), numbers
         if self._stage == 1 and config.two_stage:
             return self._switch(result, trigger), numbers
@@ -383,7 +392,7 @@ class Controller:
                     f"stage-two step budget reached: {steps_in_stage} steps since the switch at step "
                     f"{self._stage_two_origin_step} (budget {config.stage_two_max_steps})"
                 )
-        if self._evals_in_stage < config.min_evals:
+        if self._evals_in_stage < config.min_evals or not self._learning_started():
             return None
         if self._consecutive_drops >= config.drop_k:
             shortfall = self._best.success_rate - result.success_rate
@@ -399,6 +408,9 @@ class Controller:
                 f"a new peak needed > {numbers['new_peak_above']:.2f})"
             )
         return None
+
+    def _learning_started(self) -> bool:
+        return self._best is not None and self._best.success_rate > self.config.min_peak_success
 
     def _switch(self, result: EvalResult, trigger: str) -> Decision:
         reload = self._best

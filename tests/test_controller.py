@@ -426,3 +426,23 @@ def test_stage_two_started_outside_stage_two_is_an_error():
     controller = Controller(ControllerConfig(), batch_size=256, updates_per_round=500)
     with pytest.raises(ValueError, match="right after a switch"):
         controller.stage_two_started(10)
+
+
+def test_a_curve_flat_at_zero_is_not_a_plateau_until_learning_starts():
+    driver = make_driver(episodes=10, patience=3, min_evals=3)
+    decisions = driver.feed(0, 0, 0, 0, 0, 0)
+    assert set(actions(decisions)) == {"continue"}
+    assert "min_peak_success 0.00" in decisions[-1].reason
+    decisions = driver.feed(2, 2, 2, 2)
+    assert actions(decisions) == ["continue", "continue", "continue", "switch_to_stage_two"]
+    assert "plateau" in decisions[-1].reason and driver.controller.best.version == 7
+
+
+def test_a_budget_still_ends_a_stage_that_never_learned():
+    driver = make_driver(episodes=10, stage_one_max_steps=3 * STEPS_PER_EVAL, two_stage=False)
+    assert actions(driver.feed(0, 0, 0)) == ["continue", "continue", "stop"]
+
+
+def test_min_peak_success_must_be_a_rate():
+    with pytest.raises(ValueError, match="min_peak_success"):
+        ControllerConfig(min_peak_success=1.0)

@@ -233,3 +233,36 @@ def test_help_explains_the_command(capsys) -> None:
     for phrase in ("--demos", "--out", "--workers", "--task", "--n-points", "--frame", "--control-mode",
                    "--address", "RAY_ADDRESS", "resume"):
         assert phrase in text
+
+
+def test_diagnose_finds_the_shards_and_the_live_env_in_agreement(pick_demos: Path, pick_shards: Path,
+                                                                 tmp_path: Path) -> None:
+    """``evaluator.diagnose`` on real shards: the live env reproduces their states (parity), the open
+    loop covers every stored transition, and closed-loop episodes run on the demo and unseen seeds."""
+    from common.config import to_dict
+    from common.envs import EnvConfig
+    from common.policy import PolicyConfig
+    from evaluator import diagnose
+    from learner.trainer import Trainer, TrainerConfig
+
+    meta = open_dataset(pick_shards).meta
+    loader = LoaderConfig(val_fraction=0.5, prefetch=False)
+    with ShardBatchSource([pick_shards], seed=0, config=loader) as source:
+        trainer = Trainer(TrainerConfig(batch_size=8, updates_per_round=1),
+                          PolicyConfig(backbone="pointnet"), source, "cpu", seed=0)
+        trainer.metadata = {"env": to_dict(EnvConfig(task="PickCube-v0", sim_device="cpu",
+                                                     n_points=meta.n_points, obs_frame=meta.obs_frame))}
+        checkpoint = trainer.save(tmp_path / "policy.pt")
+    report_path = tmp_path / "diagnosis.json"
+    args = ["--checkpoint", str(checkpoint), "--shards", str(pick_shards), "--demos", str(pick_demos),
+            "--episodes", "2", "--max-episode-steps", "3", "--json", str(report_path)]
+    assert run_cli(diagnose.main, args) == 0
+    report = json.loads(report_path.read_text())
+    assert all(item["state_max_abs_diff"] < 1e-5 for item in report["parity"])
+    assert report["open_loop"]["transitions"] == open_dataset(pick_shards).n_transitions
+    with open_demos(pick_demos) as demos:
+        seeds = [demos[episode_id].reset_args()[0] for episode_id in demos.episode_ids]
+    assert [e["seed"] for e in report["demo_seeds"]] == seeds
+    assert [e["seed"] for e in report["unseen_seeds"]] == [200_000, 200_001]
+    assert all(e["steps"] == 3 and 0 <= e["grasped_fraction"] <= 1 and "obj_to_goal_m" in e["signals"]
+               for e in report["unseen_seeds"])

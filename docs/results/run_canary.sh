@@ -18,12 +18,16 @@ for seed in "${SEEDS[@]}"; do
     if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
       $PY -m learner.main --resume "$run"
     elif [ ! -f "$run/summary.json" ]; then
+      # Same 2,000 steps for every method: IV spends them as 1,400 in stage one and 600 in stage two.
+      budget=()
+      [ "$method" = IV ] || budget=(--set controller.stage_one_max_steps=2000)
       $PY -m learner.main --run-dir "$run" \
         --config configs/results/canary.toml --config "configs/methods/method_${method}.toml" \
-        --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false
+        --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false \
+        "${budget[@]}"
     fi
     [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes 50 \
-      --seeds 1 --workers 2 --max-episode-steps 100 --label "Method ${method}" \
+      --seeds 1 --workers 2 --max-episode-steps 200 --label "Method ${method}" \
       --json "$run/eval_best.json" | tee "$run/eval_best.txt"
   done
 done

@@ -1,0 +1,178 @@
+"""``python -m evaluator.diagnose``: where a behaviour-cloned policy fails, beyond a success rate of 0.
+
+A BC policy can fail because the data and the live env disagree (observation processing, frame,
+state layout), because it has not fit the demos, or because small errors compound once it acts on its
+own. Three measurements tell these apart, on one process and one simulator (no Ray):
+
+1. parity: the processed observation after ``reset(seed)`` of a demo episode against the first
+   stored transition of that episode (state vector difference; point clouds are random subsets, so
+   only their bounding boxes are compared);
+2. open loop: the policy mean against the demo actions on the stored observations (MSE per action
+   dimension, next to the variance of the actions, which is the MSE of predicting their mean);
+3. closed loop: episodes on the demo seeds and on unseen seeds, with the task's own progress
+   signals from ManiSkill2's ``info`` (minimum and final value of every numeric entry) and, for
+   tasks with a rigid object (PickCube-v0), the fraction of steps the gripper holds it and the
+   object's distance to the goal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.cli import run_cli
+from common.config import ConfigError
+
+UNSEEN_SEED_BASE = 200_000
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m evaluator.diagnose", description=__doc__.split("\n\n")[0]
+                                     .split(": ", 1)[1], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, metavar="CKPT", help="a run's checkpoint (.pt)")
+    parser.add_argument("--shards", required=True, metavar="DIR", help="the shards the policy was trained on")
+    parser.add_argument("--demos", required=True, metavar="TRAJECTORY.h5",
+                        help="the demos the shards were converted from (for the episode seeds)")
+    parser.add_argument("--episodes", type=int, default=3,
+                        help="demo episodes, and as many unseen seeds, to run closed loop (default 3)")
+    parser.add_argument("--max-episode-steps", type=int, default=200, help="closed-loop cap (default 200)")
+    parser.add_argument("--json", dest="json_out", help="also write the measurements to this file")
+    return parser.parse_args(argv)
+
+
+def open_loop(policy, blocks) -> dict[str, Any]:
+    """MSE of the policy mean against the demo actions, per action dimension."""
+    import torch
+
+    predictions, actions = [], []
+    with torch.no_grad():
+        for block in blocks:
+            batch = {"xyz": torch.from_numpy(block.xyz.astype(np.float32)),
+                     "rgb": torch.from_numpy(block.rgb.astype(np.float32)),
+                     "state": torch.from_numpy(block.state.astype(np.float32))}
+            predictions.append(policy.act(batch).numpy())
+            actions.append(block.action)
+    predicted, demo = np.concatenate(predictions), np.concatenate(actions)
+    return {"transitions": int(demo.shape[0]), "mse": float(((predicted - demo) ** 2).mean()),
+            "mse_per_dim": [round(float(x), 5) for x in ((predicted - demo) ** 2).mean(0)],
+            "action_variance_per_dim": [round(float(x), 5) for x in demo.var(0)]}
+
+
+def parity(env, block, seed: int) -> dict[str, float]:
+    obs, _ = env.reset(seed=seed)
+    stored = block.xyz[0].astype(np.float32)
+    return {"state_max_abs_diff": float(np.abs(obs["state"] - block.state[0]).max()),
+            "xyz_bbox_max_abs_diff": float(max(np.abs(obs["xyz"].min(0) - stored.min(0)).max(),
+                                               np.abs(obs["xyz"].max(0) - stored.max(0)).max()))}
+
+
+def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
+    """One deterministic episode with the task's progress signals tracked step by step."""
+    import torch
+
+    obs, _ = env.reset(seed=seed)
+    raw = env.unwrapped
+    holds_object = hasattr(raw, "obj") and hasattr(raw.agent, "check_grasp")
+    has_goal = hasattr(raw, "obj") and hasattr(raw, "goal_pos")
+    signals: dict[str, list[float]] = {}
+    grasped = 0
+    info: dict[str, Any] = {}
+    steps = 0
+    while steps < max_steps:
+        steps += 1
+        with torch.no_grad():
+            action = policy.act({key: torch.from_numpy(value).unsqueeze(0) for key, value in obs.items()})[0]
+        obs, _, terminated, truncated, info = env.step(action.numpy())
+        for key, value in info.items():
+            if isinstance(value, (bool, int, float, np.number, np.bool_)):
+                signals.setdefault(key, []).append(float(value))
+        grasped += bool(holds_object and raw.agent.check_grasp(raw.obj))
+        if has_goal:
+            distance = float(np.linalg.norm(np.asarray(raw.goal_pos) - raw.obj.pose.p))
+            signals.setdefault("obj_to_goal_m", []).append(distance)
+        if terminated or truncated:
+            break
+    return {"seed": seed, "success": bool(info.get("success", False)), "steps": steps,
+            "grasped_fraction": grasped / steps if holds_object else None,
+            "signals": {key: {"min": min(values), "final": values[-1]} for key, values in signals.items()
+                        if key not in ("success", "elapsed_steps")}}
+
+
+def describe(episode: dict[str, Any]) -> str:
+    parts = [f"seed {episode['seed']}: {'success' if episode['success'] else 'failure'} "
+             f"in {episode['steps']} steps"]
+    if episode["grasped_fraction"] is not None:
+        parts.append(f"grasped {episode['grasped_fraction']:.0%} of steps")
+    parts += [f"{key} min {value['min']:.3f} final {value['final']:.3f}"
+              for key, value in episode["signals"].items()]
+    return ", ".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.episodes < 1 or args.max_episode_steps < 1:
+        raise ConfigError("--episodes and --max-episode-steps must be at least 1")
+    import torch
+
+    from common.config import from_dict
+    from common.data.demos import open_demos
+    from common.data.shards import open_dataset
+    from common.envs import EnvConfig, make_env
+    from learner.checkpoint import load_checkpoint, policy_from_checkpoint
+
+    torch.set_num_threads(1)
+    if not Path(args.checkpoint).is_file():
+        raise FileNotFoundError(f"checkpoint {args.checkpoint} does not exist")
+    trained_env = load_checkpoint(args.checkpoint).get("metadata", {}).get("env")
+    if trained_env is None:
+        raise ConfigError(f"{args.checkpoint} does not record its env; it predates env metadata "
+                          "in checkpoints")
+    env_config = from_dict(EnvConfig, trained_env)
+    dataset = open_dataset(args.shards)
+    if dataset.meta.n_points != env_config.n_points or dataset.meta.obs_frame != env_config.obs_frame:
+        raise ConfigError(f"{args.shards} holds {dataset.meta.n_points} points in the "
+                          f"{dataset.meta.obs_frame} frame, the checkpoint expects {env_config.n_points} "
+                          f"in {env_config.obs_frame}")
+    demos = open_demos(args.demos, expect_env_id=env_config.task)
+    policy = policy_from_checkpoint(args.checkpoint)
+    blocks = []
+    for block in dataset.episodes():
+        blocks.append(block)
+        if len(blocks) == args.episodes:
+            break
+    demo_seeds = [demos[block.episode_id].reset_args()[0] for block in blocks]
+    env = make_env(env_config)
+    try:
+        report = {"checkpoint": args.checkpoint, "task": env_config.task,
+                  "parity": [parity(env, block, seed)
+                             for block, seed in zip(blocks, demo_seeds, strict=True)],
+                  "open_loop": open_loop(policy, blocks),
+                  "demo_seeds": [closed_loop(env, policy, seed, args.max_episode_steps)
+                                 for seed in demo_seeds],
+                  "unseen_seeds": [closed_loop(env, policy, UNSEEN_SEED_BASE + index, args.max_episode_steps)
+                                   for index in range(args.episodes)]}
+    finally:
+        env.close()
+        demos.close()
+    worst = max(item["state_max_abs_diff"] for item in report["parity"])
+    print(f"parity: state vectors differ by at most {worst:.2e} between the live env and the shards")
+    loop = report["open_loop"]
+    print(f"open loop on {loop['transitions']} demo transitions: MSE {loop['mse']:.5f}\n"
+          f"  per dimension {loop['mse_per_dim']}\n  action variance {loop['action_variance_per_dim']}")
+    for name in ("demo_seeds", "unseen_seeds"):
+        print(f"closed loop, {name.replace('_', ' ')}:")
+        for episode in report[name]:
+            print("  " + describe(episode))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

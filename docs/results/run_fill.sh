@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The Fill-v0 measurement of docs/results.md: 10 scripted demos, conversion, GP2E, 4 evaluation episodes.
+# Usage: bash docs/results/run_fill.sh   (reruns skip what is finished and resume an interrupted run)
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+PY=.venv/bin/python
+
+[ -f data/fill/demos/trajectory.h5 ] || $PY -m actors.generate --task Fill-v0 --episodes 10 --workers 2 \
+  --out data/fill/demos --seed 100 --sim-device cpu
+[ -f data/fill/shards/manifest.json ] || $PY -m actors.convert --demos data/fill/demos/trajectory.h5 \
+  --out data/fill/shards --workers 2 --task Fill-v0 --n-points 1200 --frame ee --sim-device cpu
+
+run=runs/results/fill-method_III-seed0
+if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
+  $PY -m learner.main --resume "$run"
+elif [ ! -f "$run/summary.json" ]; then
+  $PY -m learner.main --run-dir "$run" --config configs/methods/method_III.toml \
+    --config configs/results/fill.toml --set metrics.enabled=false
+fi

@@ -38,6 +38,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     parser.add_argument("--json", dest="json_out", help="also write every episode's result to this file")
     parser.add_argument("--label", default=None, help="row name in the table (default: the backbone)")
+    parser.add_argument("--record-video", type=int, default=0, metavar="N",
+                        help="also replay the first N episodes of the first seed list of each checkpoint "
+                        "from the render camera and save them as GIFs (default 0: none)")
+    parser.add_argument("--video-dir", metavar="DIR",
+                        help="where the GIFs go (default: video/ beside each checkpoint)")
     return parser.parse_args(argv)
 
 
@@ -65,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--task: unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
     if args.episodes < 1 or args.seeds < 1 or args.workers < 1:
         raise ConfigError("--episodes, --seeds and --workers must be at least 1")
+    if not 0 <= args.record_video <= args.episodes:
+        raise ConfigError(f"--record-video must lie in 0..--episodes ({args.episodes})")
     from actors.env_actor import state_dict_to_numpy
     from actors.ray_work import connect_ray
     from evaluator.service import EvalConfig, Evaluator
@@ -106,6 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table({label: {env.task: rates}}))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps([summary.to_dict() for summary in summaries], indent=1))
+    if args.record_video:
+        from evaluator.video import record_episodes
+
+        for index, checkpoint in enumerate(args.checkpoint):
+            out = Path(args.video_dir) if args.video_dir else Path(checkpoint).parent / "video"
+            if args.video_dir and len(args.checkpoint) > 1:
+                out = out / f"checkpoint{index}"
+            gifs = record_episodes(checkpoint, env.task, seed_lists[0][:args.record_video], out,
+                                   env_config=env, max_steps=args.max_episode_steps or 10_000)
+            print(f"{checkpoint}: {len(gifs)} episode GIF(s) in {out}")
     return 0
 
 

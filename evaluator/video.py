@@ -77,8 +77,10 @@ def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out
                 if terminated or truncated:
                     break
             path = out / f"{task}-seed{seed}.gif"
-            frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0,
-                           optimize=True)
+            partial = path.with_name(path.name + ".partial")
+            frames[0].save(partial, format="GIF", save_all=True, append_images=frames[1:],
+                           duration=round(1000 / fps), loop=0, optimize=True)
+            partial.replace(path)
             paths.append(path)
     finally:
         env.close()

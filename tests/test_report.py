@@ -170,8 +170,6 @@ def test_not_a_run_dir_is_one_line_and_exit_2(tmp_path):
 
 @pytest.mark.slow
 def test_report_and_episode_gifs_of_a_real_run(canary_shards, tmp_path):
-    from evaluator.video import record_episodes
-
     run = tmp_path / "run"
     overrides = [f"data.shards={canary_shards}", "run.torch_threads=1", "trainer.updates_per_round=10",
                  "trainer.batch_size=16", "eval.episodes=3", "eval.max_episode_steps=8", "eval.eval_every=1",
@@ -192,8 +190,13 @@ def test_report_and_episode_gifs_of_a_real_run(canary_shards, tmp_path):
     assert [int(row[0]) for row in rows] == [record["version"] for record in evaluations]
     assert [row[3] for row in rows] == [f"{r['successes']}/{r['episodes']}" for r in evaluations]
 
-    seeds = [100_000, 100_001]
-    gifs = record_episodes(run / "best.pt", "PickCube-v0", seeds, tmp_path / "video", max_steps=5)
+    video = tmp_path / "video"
+    command = [sys.executable, "-m", "evaluator.main", "--checkpoint", str(run / "best.pt"),
+               "--episodes", "2", "--seeds", "1", "--seed-base", "100000", "--workers", "1",
+               "--max-episode-steps", "5", "--record-video", "2", "--video-dir", str(video)]
+    evaluation = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+    gifs = sorted(video.iterdir())
     assert [path.name for path in gifs] == ["PickCube-v0-seed100000.gif", "PickCube-v0-seed100001.gif"]
     for path in gifs:
         with Image.open(path) as animation:

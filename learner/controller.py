@@ -118,6 +118,8 @@ class EvalResult:
     stage: int
     successes: int
     episodes: int
+    mean_return: float | None = None
+    """Mean episode return (the task's dense reward): breaks ties in success for the best checkpoint."""
 
     def __post_init__(self) -> None:
         if self.stage not in (1, 2):
@@ -235,7 +237,9 @@ class Controller:
 
     @property
     def best(self) -> EvalResult | None:
-        """Highest success rate seen over both stages (earliest on ties): the run's final artifact."""
+        """Highest success rate seen over both stages: the run's final artifact. Ties go to the higher
+        mean return, so a run whose success stays flat (at zero, early on) still ends with its most
+        advanced policy; without returns, to the earliest."""
         return self._best
 
     @property
@@ -454,10 +458,13 @@ class Controller:
         return self.config.noise_z * combined
 
     def _update_best(self, result: EvalResult) -> bool:
-        if self._best is None or result.success_rate > self._best.success_rate:
+        best = self._best
+        better = best is None or result.success_rate > best.success_rate or (
+            result.success_rate == best.success_rate and result.mean_return is not None
+            and best.mean_return is not None and result.mean_return > best.mean_return)
+        if better:
             self._best = result
-            return True
-        return False
+        return better
 
     def _record(self, result: EvalResult, decision: Decision, numbers: dict[str, Any]) -> None:
         record = {

@@ -215,8 +215,10 @@ class Run:
             if any(v not in observed and v not in self._held for v in earlier):
                 break
             record = self._held.pop(version)
+            returns = [episode["episode_return"] for episode in record.get("results", [])]
             result = EvalResult(version=version, step=record["step"], stage=record["stage"],
-                                successes=record["successes"], episodes=record["episodes"])
+                                successes=record["successes"], episodes=record["episodes"],
+                                mean_return=sum(returns) / len(returns) if returns else None)
             decision = self.controller.observe(result)
             observed.add(version)
             self.export_evaluation(record, decision)

@@ -332,7 +332,8 @@ def test_decision_log_records_every_decision_with_reasons_and_numbers(tmp_path, 
     assert len(records) == len(CURVE)
     assert [record["decision"]["action"] for record in records] == actions(decisions)
     assert [record["decision"]["reason"] for record in records] == [d.reason for d in decisions]
-    assert records[3]["result"] == {"version": 4, "step": 2000, "stage": 1, "successes": 60, "episodes": 100}
+    assert records[3]["result"] == {"version": 4, "step": 2000, "stage": 1, "successes": 60, "episodes": 100,
+                                 "mean_return": None}
     assert records[3]["numbers"]["success_rate"] == pytest.approx(0.6)
     assert {"new_peak_above", "drop_below", "drop_band", "evals_since_peak"} <= set(records[3]["numbers"])
     switch = next(record for record in records if record["decision"]["action"] == "switch_to_stage_two")
@@ -446,3 +447,20 @@ def test_a_budget_still_ends_a_stage_that_never_learned():
 def test_min_peak_success_must_be_a_rate():
     with pytest.raises(ValueError, match="min_peak_success"):
         ControllerConfig(min_peak_success=1.0)
+
+
+def test_ties_in_success_go_to_the_higher_mean_return():
+    controller = Controller(ControllerConfig(), batch_size=256, updates_per_round=500)
+    for version, mean_return in enumerate([20.0, 45.0, 30.0], start=1):
+        controller.observe(EvalResult(version=version, step=version * STEPS_PER_EVAL, stage=1, successes=0,
+                                      episodes=10, mean_return=mean_return))
+    assert controller.best.version == 2
+    controller.observe(EvalResult(version=4, step=4 * STEPS_PER_EVAL, stage=1, successes=1, episodes=10,
+                                  mean_return=10.0))
+    assert controller.best.version == 4  # success first: the return only breaks ties
+
+
+def test_without_returns_ties_go_to_the_earliest():
+    driver = make_driver(episodes=10)
+    driver.feed(0, 0, 0)
+    assert driver.controller.best.version == 1

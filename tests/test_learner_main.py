@@ -149,6 +149,8 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["stopped_by_signal"] == "SIGINT" and summary["best_checkpoint"] == "best.pt"
     assert (run_dir / "best.pt").is_file()
+    decided = read_jsonl(run_dir / "controller.jsonl")
+    assert all(isinstance(record["result"]["mean_return"], float) for record in decided)
     stopped_at = summary["steps"]
 
     refused = learner("--resume", str(run_dir), "--set", "trainer.batch_size=8")

@@ -6,7 +6,8 @@ own. Three measurements tell these apart, on one process and one simulator (no R
 
 1. parity: the processed observation after ``reset(seed)`` of a demo episode against the first
    stored transition of that episode (state vector difference; point clouds are random subsets, so
-   only their bounding boxes are compared);
+   only their bounding boxes are compared), then a replay of the stored actions: how far the live
+   states drift from the stored ones, and whether the replay still succeeds;
 2. open loop: the policy mean against the demo actions on the stored observations (MSE per action
    dimension, next to the variance of the actions, which is the MSE of predicting their mean);
 3. closed loop: episodes on the demo seeds and on unseen seeds, with the task's own progress
@@ -64,12 +65,19 @@ def open_loop(policy, blocks) -> dict[str, Any]:
             "action_variance_per_dim": [round(float(x), 5) for x in demo.var(0)]}
 
 
-def parity(env, block, seed: int) -> dict[str, float]:
+def parity(env, block, seed: int) -> dict[str, Any]:
+    """The live env against the stored episode: at reset, and along a replay of the stored actions."""
     obs, _ = env.reset(seed=seed)
     stored = block.xyz[0].astype(np.float32)
-    return {"state_max_abs_diff": float(np.abs(obs["state"] - block.state[0]).max()),
-            "xyz_bbox_max_abs_diff": float(max(np.abs(obs["xyz"].min(0) - stored.min(0)).max(),
-                                               np.abs(obs["xyz"].max(0) - stored.max(0)).max()))}
+    report = {"state_max_abs_diff": float(np.abs(obs["state"] - block.state[0]).max()),
+              "xyz_bbox_max_abs_diff": float(max(np.abs(obs["xyz"].min(0) - stored.min(0)).max(),
+                                                 np.abs(obs["xyz"].max(0) - stored.max(0)).max()))}
+    drift, info = 0.0, {}
+    for step, action in enumerate(block.action):
+        if step > 0:
+            drift = max(drift, float(np.abs(obs["state"] - block.state[step]).max()))
+        obs, _, _, _, info = env.step(action)
+    return report | {"replay_state_max_abs_diff": drift, "replay_success": bool(info.get("success", False))}
 
 
 def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
@@ -161,7 +169,11 @@ def main(argv: list[str] | None = None) -> int:
         env.close()
         demos.close()
     worst = max(item["state_max_abs_diff"] for item in report["parity"])
-    print(f"parity: state vectors differ by at most {worst:.2e} between the live env and the shards")
+    drift = max(item["replay_state_max_abs_diff"] for item in report["parity"])
+    replayed = sum(item["replay_success"] for item in report["parity"])
+    print(f"parity: state vectors differ by at most {worst:.2e} at reset between the live env and the "
+          f"shards; replaying the stored actions, states drift by at most {drift:.2e} and "
+          f"{replayed}/{len(report['parity'])} replays succeed")
     loop = report["open_loop"]
     print(f"open loop on {loop['transitions']} demo transitions: MSE {loop['mse']:.5f}\n"
           f"  per dimension {loop['mse_per_dim']}\n  action variance {loop['action_variance_per_dim']}")

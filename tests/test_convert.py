@@ -258,7 +258,8 @@ def test_diagnose_finds_the_shards_and_the_live_env_in_agreement(pick_demos: Pat
             "--episodes", "2", "--max-episode-steps", "3", "--json", str(report_path)]
     assert run_cli(diagnose.main, args) == 0
     report = json.loads(report_path.read_text())
-    assert all(item["state_max_abs_diff"] < 1e-5 for item in report["parity"])
+    assert all(item["state_max_abs_diff"] < 1e-5 and item["replay_success"] for item in report["parity"])
+    assert all(item["replay_state_max_abs_diff"] < 0.1 for item in report["parity"])
     assert report["open_loop"]["transitions"] == open_dataset(pick_shards).n_transitions
     with open_demos(pick_demos) as demos:
         seeds = [demos[episode_id].reset_args()[0] for episode_id in demos.episode_ids]

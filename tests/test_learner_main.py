@@ -126,7 +126,7 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     run_dir = tmp_path / "run"
     args = ["--run-dir", str(run_dir), "--set", f"data.shards={canary_shards}", *SMALL_RUN,
             "--set", "run.max_steps=100000", "--set", "controller.patience=100",
-            "--set", "controller.min_evals=100"]
+            "--set", "controller.min_evals=100", "--set", "controller.stage_one_max_steps=100000"]
     log_path = tmp_path / "learner.log"
     with open(log_path, "w") as log:
         process = subprocess.Popen([sys.executable, "-m", "learner.main", *args], cwd=REPO, stdout=log,

@@ -93,9 +93,7 @@ class EvalWorker:
         total_reward, steps, success = 0.0, 0, False
         limit = self.max_episode_steps
         while True:
-            batch = {key: torch.from_numpy(value).unsqueeze(0) for key, value in obs.items()}
-            action = self.policy.act(batch)[0].numpy()
-            obs, reward, terminated, truncated, info = self.env.step(action)
+            obs, reward, terminated, truncated, info = self.env.step(self.policy.act_on(obs))
             total_reward += float(reward)
             steps += 1
             success = bool(info.get("success", False))

@@ -28,6 +28,7 @@ import h5py
 from actors.experts import EXPERT_TASKS, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, RecordedEpisode, record_episode
 from actors.ray_work import EpisodeDispatcher, connect_ray
+from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from common.envs import EnvConfig, EnvError, make_raw_env
@@ -131,18 +132,12 @@ class PartStore:
         """Trajectory files first, the outcome last: an outcome on disk means the seed is complete."""
         stem = self._stem(seed)
         if recorded.h5_bytes is not None:
-            _write_atomically(stem.with_suffix(".h5"), recorded.h5_bytes)
-            _write_atomically(stem.with_suffix(".json"), json.dumps(recorded.json_document).encode())
-        _write_atomically(stem.with_suffix(".outcome.json"), json.dumps(recorded.outcome.to_dict()).encode())
+            write_atomically(stem.with_suffix(".h5"), recorded.h5_bytes)
+            write_atomically(stem.with_suffix(".json"), json.dumps(recorded.json_document).encode())
+        write_atomically(stem.with_suffix(".outcome.json"), json.dumps(recorded.outcome.to_dict()).encode())
 
     def remove(self) -> None:
         shutil.rmtree(self.root)
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
 
 
 def merge_parts(parts: PartStore, seeds: Sequence[int], out_dir: Path) -> int:

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 
@@ -52,13 +53,12 @@ def open_loop(policy, blocks) -> dict[str, Any]:
     import torch
 
     predictions, actions = [], []
-    with torch.no_grad():
-        for block in blocks:
-            batch = {"xyz": torch.from_numpy(block.xyz.astype(np.float32)),
-                     "rgb": torch.from_numpy(block.rgb.astype(np.float32)),
-                     "state": torch.from_numpy(block.state.astype(np.float32))}
-            predictions.append(policy.act(batch).numpy())
-            actions.append(block.action)
+    for block in blocks:
+        batch = {"xyz": torch.from_numpy(block.xyz.astype(np.float32)),
+                 "rgb": torch.from_numpy(block.rgb.astype(np.float32)),
+                 "state": torch.from_numpy(block.state.astype(np.float32))}
+        predictions.append(policy.act(batch).numpy())
+        actions.append(block.action)
     predicted, demo = np.concatenate(predictions), np.concatenate(actions)
     return {"transitions": int(demo.shape[0]), "mse": float(((predicted - demo) ** 2).mean()),
             "mse_per_dim": [round(float(x), 5) for x in ((predicted - demo) ** 2).mean(0)],
@@ -82,7 +82,6 @@ def parity(env, block, seed: int) -> dict[str, Any]:
 
 def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
     """One deterministic episode with the task's progress signals tracked step by step."""
-    import torch
 
     obs, _ = env.reset(seed=seed)
     raw = env.unwrapped
@@ -94,9 +93,7 @@ def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
     steps = 0
     while steps < max_steps:
         steps += 1
-        with torch.no_grad():
-            action = policy.act({key: torch.from_numpy(value).unsqueeze(0) for key, value in obs.items()})[0]
-        obs, _, terminated, truncated, info = env.step(action.numpy())
+        obs, _, terminated, truncated, info = env.step(policy.act_on(obs))
         for key, value in info.items():
             if isinstance(value, (bool, int, float, np.number, np.bool_)):
                 signals.setdefault(key, []).append(float(value))
@@ -132,12 +129,13 @@ def main(argv: list[str] | None = None) -> int:
     from common.data.demos import open_demos
     from common.data.shards import open_dataset
     from common.envs import EnvConfig, make_env
-    from learner.checkpoint import load_checkpoint, policy_from_checkpoint
+    from learner.checkpoint import load_checkpoint, policy_from_payload
 
     torch.set_num_threads(1)
     if not Path(args.checkpoint).is_file():
         raise FileNotFoundError(f"checkpoint {args.checkpoint} does not exist")
-    trained_env = load_checkpoint(args.checkpoint).get("metadata", {}).get("env")
+    payload = load_checkpoint(args.checkpoint)
+    trained_env = payload.get("metadata", {}).get("env")
     if trained_env is None:
         raise ConfigError(f"{args.checkpoint} does not record its env; it predates env metadata "
                           "in checkpoints")
@@ -148,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{dataset.meta.obs_frame} frame, the checkpoint expects {env_config.n_points} "
                           f"in {env_config.obs_frame}")
     demos = open_demos(args.demos, expect_env_id=env_config.task)
-    policy = policy_from_checkpoint(args.checkpoint)
+    policy = policy_from_payload(payload)
     blocks = []
     for block in dataset.episodes():
         blocks.append(block)
@@ -182,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         for episode in report[name]:
             print("  " + describe(episode))
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(report, indent=1))
+        write_atomically(args.json_out, json.dumps(report, indent=1))
     return 0
 
 

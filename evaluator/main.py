@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError, from_dict, to_dict
 from common.envs import TASKS, EnvConfig
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
           f"({len(payloads)} checkpoint(s) x {args.seeds} seed list(s) x {args.episodes} episodes)\n")
     print(format_table({label: {env.task: rates}}))
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps([summary.to_dict() for summary in summaries], indent=1))
+        write_atomically(args.json_out, json.dumps([summary.to_dict() for summary in summaries], indent=1))
     if args.record_video:
         from evaluator.video import record_episodes
 

@@ -7,6 +7,7 @@ video codec needed) and downscaled to keep them small enough to attach to a repo
 
 from __future__ import annotations
 
+import io
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -14,6 +15,7 @@ from typing import Any
 
 from PIL import Image
 
+from common.atomic import write_atomically
 from common.config import ConfigError, from_dict
 from common.envs import EnvConfig
 
@@ -49,8 +51,6 @@ def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out
     """
     import dataclasses
 
-    import torch
-
     from common.envs import make_env
     from learner.checkpoint import policy_from_checkpoint
 
@@ -69,18 +69,15 @@ def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out
             obs, _ = env.reset(seed=seed)
             frames = [render_frame(env, frame_size)]
             for _ in range(max_steps):
-                batch = {key: torch.from_numpy(value).unsqueeze(0) for key, value in obs.items()}
-                with torch.no_grad():
-                    action = policy.act(batch)[0].numpy()
-                obs, _reward, terminated, truncated, _info = env.step(action)
+                obs, _reward, terminated, truncated, _info = env.step(policy.act_on(obs))
                 frames.append(render_frame(env, frame_size))
                 if terminated or truncated:
                     break
             path = out / f"{task}-seed{seed}.gif"
-            partial = path.with_name(path.name + ".partial")
-            frames[0].save(partial, format="GIF", save_all=True, append_images=frames[1:],
+            animation = io.BytesIO()
+            frames[0].save(animation, format="GIF", save_all=True, append_images=frames[1:],
                            duration=round(1000 / fps), loop=0, optimize=True)
-            partial.replace(path)
+            write_atomically(path, animation.getvalue())
             paths.append(path)
     finally:
         env.close()

@@ -53,7 +53,11 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def policy_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Policy:
     """The trained policy alone (for actors and the evaluator), in eval mode."""
-    payload = load_checkpoint(path, map_location=device)
+    return policy_from_payload(load_checkpoint(path, map_location=device), device)
+
+
+def policy_from_payload(payload: dict[str, Any], device: str | torch.device = "cpu") -> Policy:
+    """The policy of an already loaded checkpoint, in eval mode."""
     config = from_dict(PolicyConfig, payload["policy_config"])
     policy = build_policy(config, payload["state_dim"], payload["action_low"], payload["action_high"])
     policy.load_state_dict(payload["model"])

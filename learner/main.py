@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError, apply_overrides, from_dict
 from learner.config import RunConfig, describe_keys, load_run_config
@@ -141,9 +142,7 @@ class Run:
         return {"version": 0, "submitted": [], "skipped_evals": 0}
 
     def _save_state(self) -> None:
-        partial = self.state_path.with_suffix(".json.partial")
-        partial.write_text(json.dumps(self.state, indent=1))
-        os.replace(partial, self.state_path)
+        write_atomically(self.state_path, json.dumps(self.state, indent=1))
 
     def version_path(self, version: int) -> Path:
         return self.checkpoints / f"v{version:04d}.pt"
@@ -154,9 +153,7 @@ class Run:
 
         path = self.run_dir / "train.jsonl"
         kept = [record for record in read_jsonl(path) if record["step"] <= self.trainer.step]
-        partial = path.with_suffix(".jsonl.partial")
-        partial.write_text("".join(json.dumps(record) + "\n" for record in kept))
-        os.replace(partial, path)
+        write_atomically(path, "".join(json.dumps(record) + "\n" for record in kept))
 
     def resubmit_unfinished(self) -> None:
         """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones."""
@@ -391,12 +388,6 @@ def resumed_config(run_dir: Path, files: list[str], overrides: list[str]) -> Run
     if overrides:
         write_atomically(run_dir / CONFIG_FILE, json.dumps(dataclasses.asdict(config), indent=1))
     return config
-
-
-def write_atomically(path: Path, text: str) -> None:
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text)
-    os.replace(partial, path)
 
 
 def new_run_dir(config: RunConfig, explicit: str | None) -> Path:

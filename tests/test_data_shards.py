@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common import atomic
 from common.data import shards
 from common.data.shards import (
     MANIFEST_NAME,
@@ -183,7 +184,7 @@ def _failing_fsync(monkeypatch: pytest.MonkeyPatch, fail_on_call: int) -> None:
             raise OSError(28, "No space left on device")
         real_fsync(fd)
 
-    monkeypatch.setattr(shards.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
 
 
 def test_crash_mid_shard_write_leaves_no_partial_file(tmp_path: Path, monkeypatch) -> None:

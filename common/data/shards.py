@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,6 +32,8 @@ from typing import Any
 import msgpack
 import numpy as np
 import zstandard
+
+from common.atomic import TEMP_SUFFIX, write_atomically
 
 SCHEMA_VERSION = 1
 SHARD_FORMAT = "gp2e-shard"
@@ -45,7 +45,6 @@ XYZ_GRID_M = 2.0**-11  # 0.49 mm grid for float16 xyz: round-off <= 0.25 mm belo
 GOAL_RGB = -1.0
 
 _SHARD_PATTERN = re.compile(r"shard-(\d{5})\.msgpack")
-_TEMP_SUFFIX = ".tmp"
 _OBS_KEYS = ("xyz", "rgb", "state")
 _COLUMNS = ("xyz", "rgb", "state", "action", "step", "done", "success")
 _HALF = ("xyz", "rgb")  # stored as float16 when the shard's measured round-off allows it
@@ -209,22 +208,6 @@ def _half_precision_error(name: str, arrays: Sequence[np.ndarray]) -> float:
                 error = np.abs(_half_precision(name, array).astype(np.float32) - array)
             worst = max(worst, float(np.nan_to_num(error, nan=np.inf).max()))
     return worst
-
-
-def _write_atomically(path: Path, data: bytes) -> None:
-    """Temp file in the same folder, fsync, rename: readers see the old file or the whole new one."""
-    handle = tempfile.NamedTemporaryFile(
-        dir=path.parent, prefix=f".{path.name}.", suffix=_TEMP_SUFFIX, delete=False
-    )
-    try:
-        with handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(handle.name, path)
-    except BaseException:
-        Path(handle.name).unlink(missing_ok=True)
-        raise
 
 
 def encode_shard(
@@ -455,7 +438,7 @@ class DatasetWriter:
         self.transitions_per_shard = transitions_per_shard
         self.compression_level = compression_level
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        for stale in self.out_dir.glob(f".*{_TEMP_SUFFIX}"):
+        for stale in self.out_dir.glob(f".*{TEMP_SUFFIX}"):
             stale.unlink()
         self._shards: list[ShardInfo] = []
         self._excluded: dict[int, str] = {}
@@ -534,7 +517,7 @@ class DatasetWriter:
         index = max((int(_SHARD_PATTERN.fullmatch(s.file).group(1)) for s in self._shards), default=-1) + 1
         path = self.out_dir / f"shard-{index:05d}.msgpack"
         data, header = encode_shard(self.meta, self._pending, self.compression_level)
-        _write_atomically(path, data)
+        write_atomically(path, data)
         self._shards.append(_shard_info(path.name, data, header, self._pending))
         self._pending = []
         self._pending_transitions = 0
@@ -566,7 +549,7 @@ class DatasetWriter:
     def _write_manifest(self, complete: bool) -> Path:
         path = self.out_dir / MANIFEST_NAME
         manifest = _manifest_document(self.meta, self._shards, self._excluded, complete)
-        _write_atomically(path, (json.dumps(manifest, indent=1) + "\n").encode())
+        write_atomically(path, (json.dumps(manifest, indent=1) + "\n").encode())
         return path
 
 

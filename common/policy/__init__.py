@@ -36,6 +36,11 @@ class Policy(nn.Module):
         """The evaluation action: the mean, without building a graph."""
         return self(batch)
 
+    def act_on(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The evaluation action for one processed observation from an env (numpy in, numpy out)."""
+        batch = {key: torch.from_numpy(value).unsqueeze(0) for key, value in observation.items()}
+        return self.act(batch)[0].cpu().numpy()
+
 
 def build_policy(
     config: PolicyConfig,

@@ -193,9 +193,18 @@ def test_report_and_episode_gifs_of_a_real_run(canary_shards, tmp_path):
     video = tmp_path / "video"
     command = [sys.executable, "-m", "evaluator.main", "--checkpoint", str(run / "best.pt"),
                "--episodes", "2", "--seeds", "1", "--seed-base", "100000", "--workers", "1",
-               "--max-episode-steps", "5", "--record-video", "2", "--video-dir", str(video)]
+               "--max-episode-steps", "5", "--record-video", "2", "--video-dir", str(video),
+               "--json", str(run / "eval_best.json")]
     evaluation = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert evaluation.returncode == 0, evaluation.stderr[-3000:]
+    [measured] = json.loads((run / "eval_best.json").read_text())
+    seeds_table = subprocess.run([sys.executable, "-m", "evaluator.table", str(run)], cwd=REPO,
+                                 capture_output=True, text=True, timeout=120)
+    assert seeds_table.returncode == 0, seeds_table.stderr[-3000:]
+    summary = json.loads((run / "summary.json").read_text())
+    assert (f"| IV: GP2E + two-stage | PickCube-v0 | 0 | {measured['successes']}/2 = "
+            f"{measured['success_rate']:.2f}") in seeds_table.stdout
+    assert f"step {summary['best']['step']:,}, stage {summary['best']['stage']}" in seeds_table.stdout
     gifs = sorted(video.iterdir())
     assert [path.name for path in gifs] == ["PickCube-v0-seed100000.gif", "PickCube-v0-seed100001.gif"]
     for path in gifs:

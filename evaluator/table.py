@@ -1,0 +1,155 @@
+"""``python -m evaluator.table RUN_DIR...``: the paper's Table I over training seeds, from finished runs.
+
+Each RUN_DIR is a finished ``python -m learner.main`` run whose chosen checkpoint was then evaluated
+with ``python -m evaluator.main --checkpoint RUN_DIR/best.pt --json RUN_DIR/eval_best.json``. Runs are
+grouped by method (backbone and two-stage flag, named after the paper's ablation) and task. The first
+table gives success mean ± std over each group's training seeds; the second one row per run: its
+success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch and the
+wall times. Nothing is re-evaluated, so the tables are exactly the numbers the runs wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.atomic import write_atomically
+from common.cli import run_cli
+from common.config import ConfigError
+from evaluator.stats import format_mean_std, format_table, wilson_interval
+
+DEFAULT_EVAL_FILE = "eval_best.json"
+METHOD_NAMES = {
+    ("pointnet", False): "I: PointNet",
+    ("pointnet", True): "II: PointNet + two-stage",
+    ("gp2e", False): "III: GP2E",
+    ("gp2e", True): "IV: GP2E + two-stage",
+}
+
+
+@dataclass(frozen=True)
+class SeedRun:
+    """One training seed of one method: what its run wrote and what evaluator.main measured."""
+
+    run_dir: Path
+    task: str
+    method: str
+    seed: int
+    successes: int
+    episodes: int
+    chosen: dict
+    steps: int
+    switch_step: int | None
+    training_seconds: float
+    wall_seconds: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.episodes
+
+
+def method_name(config: dict) -> str:
+    backbone = config["policy"]["backbone"]
+    return METHOD_NAMES.get((backbone, bool(config["controller"]["two_stage"])), backbone)
+
+
+def read_json(path: Path, missing_hint: str):
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: {missing_hint}")
+    return json.loads(path.read_text())
+
+
+def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> SeedRun:
+    run_dir = Path(run_dir)
+    config = read_json(run_dir / "config.json", "pass a run directory of python -m learner.main")
+    summary = read_json(run_dir / "summary.json",
+                        f"the run has not finished; finish it with python -m learner.main --resume {run_dir}")
+    evaluations = read_json(run_dir / eval_file,
+                            f"evaluate it first: python -m evaluator.main --checkpoint {run_dir / 'best.pt'} "
+                            f"--json {run_dir / eval_file}")
+    if not evaluations:
+        raise ConfigError(f"{run_dir / eval_file} holds no evaluation; rerun python -m evaluator.main")
+    switch = summary.get("stage_switch") or {}
+    return SeedRun(run_dir=run_dir, task=config["env"]["task"], method=method_name(config),
+                   seed=int(config["run"]["seed"]),
+                   successes=sum(record["successes"] for record in evaluations),
+                   episodes=sum(record["episodes"] for record in evaluations),
+                   chosen=summary.get("best") or {}, steps=int(summary["steps"]),
+                   switch_step=switch.get("at_step"), training_seconds=float(summary["training_seconds"]),
+                   wall_seconds=float(summary["wall_seconds"]))
+
+
+def group_runs(runs: list[SeedRun]) -> dict[str, dict[str, list[SeedRun]]]:
+    """``groups[method][task]``: that method's runs on that task in seed order; a seed twice is an error."""
+    groups: dict[str, dict[str, list[SeedRun]]] = {}
+    for run in sorted(runs, key=lambda run: (run.method, run.task, run.seed)):
+        same = groups.setdefault(run.method, {}).setdefault(run.task, [])
+        if any(other.seed == run.seed for other in same):
+            raise ConfigError(f"two runs of {run.method} on {run.task} with training seed {run.seed}: "
+                              f"{same[0].run_dir} and {run.run_dir}; pass one of them")
+        same.append(run)
+    return groups
+
+
+def success_table(runs: list[SeedRun]) -> str:
+    """Table I form: success mean ± std over training seeds per method and task."""
+    groups = group_runs(runs)
+    tasks = sorted({run.task for run in runs})
+    for method, per_task in groups.items():
+        if sorted(per_task) != tasks:
+            raise ConfigError(f"{method} has runs on {', '.join(sorted(per_task))} but the table has "
+                              f"{', '.join(tasks)}; pass every method's runs on the same tasks")
+    return format_table({method: {task: [run.success_rate for run in per_task[task]] for task in tasks}
+                         for method, per_task in groups.items()})
+
+
+def describe_checkpoint(chosen: dict) -> str:
+    if not chosen:
+        return "none evaluated"
+    return f"v{chosen['version']}, step {chosen['step']:,}, stage {chosen['stage']}"
+
+
+def runs_table(runs: list[SeedRun]) -> str:
+    """One row per run, then the mean over seeds for each method and task."""
+    lines = ["| method | task | training seed | success (95% CI) | chosen checkpoint | steps | stage switch "
+             "| training / whole run |", "|---" * 8 + "|"]
+    for method, per_task in group_runs(runs).items():
+        for task, seeds in per_task.items():
+            for run in seeds:
+                low, high = wilson_interval(run.successes, run.episodes)
+                switch = "none" if run.switch_step is None else f"step {run.switch_step:,}"
+                success = f"{run.successes}/{run.episodes} = {run.success_rate:.2f} ({low:.2f}–{high:.2f})"
+                checkpoint = describe_checkpoint(run.chosen)
+                lines.append(f"| {method} | {task} | {run.seed} | {success} | {checkpoint} | {run.steps:,} "
+                             f"| {switch} | {run.training_seconds:,.0f} s / {run.wall_seconds:,.0f} s |")
+            rates = [run.success_rate for run in seeds]
+            training = format_mean_std([run.training_seconds for run in seeds], digits=0)
+            wall = format_mean_std([run.wall_seconds for run in seeds], digits=0)
+            lines.append(f"| **{method}** | {task} | mean of {len(seeds)} | **{format_mean_std(rates)}** "
+                         f"| | | | {training} s / {wall} s |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evaluator.table", description=__doc__.split("\n\n")[0]
+                                     .split(": ", 1)[1], epilog=__doc__.split("\n\n")[1],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="finished, evaluated run directories")
+    parser.add_argument("--eval-file", default=DEFAULT_EVAL_FILE,
+                        help="the evaluator.main --json file inside each run directory "
+                        f"(default {DEFAULT_EVAL_FILE})")
+    parser.add_argument("--markdown", metavar="OUT", help="also write both tables to this Markdown file")
+    args = parser.parse_args(argv)
+    runs = [load_seed_run(run_dir, args.eval_file) for run_dir in args.run_dirs]
+    text = f"{success_table(runs)}\n\n{runs_table(runs)}\n"
+    print(text, end="")
+    if args.markdown:
+        write_atomically(args.markdown, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

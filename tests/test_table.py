@@ -1,0 +1,86 @@
+"""evaluator.table: grouping runs by method and task, mean ± std over training seeds, clear errors.
+
+These fast tests write run directories in learner.main's and evaluator.main's formats; the slow test
+in test_report.py builds the table from a real run and a real evaluator.main --json file.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.config import ConfigError
+from evaluator import table
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write_run(root: Path, backbone: str, two_stage: bool, seed: int, successes: list[int],
+              task: str = "PickCube-v0", episodes: int = 50, evaluated: bool = True) -> Path:
+    """A finished run; ``successes`` has one count per seed list of its evaluator.main --json file."""
+    run_dir = root / f"{backbone}-{two_stage}-{task}-seed{seed}"
+    run_dir.mkdir(parents=True)
+    config = {"env": {"task": task}, "run": {"seed": seed}, "policy": {"backbone": backbone},
+              "controller": {"two_stage": two_stage}}
+    (run_dir / "config.json").write_text(json.dumps(config))
+    summary = {"steps": 2030 if two_stage else 2000, "training_seconds": 300.0 + seed,
+               "wall_seconds": 600.0 + 10 * seed,
+               "best": {"version": 2, "step": 1400, "stage": 1, "successes": 0, "episodes": 10},
+               "stage_switch": {"at_version": 2, "at_step": 1400} if two_stage else None}
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+    if evaluated:
+        records = [{"version": index + 1, "successes": count, "episodes": episodes}
+                   for index, count in enumerate(successes)]
+        (run_dir / table.DEFAULT_EVAL_FILE).write_text(json.dumps(records))
+    return run_dir
+
+
+def test_mean_and_std_over_training_seeds_per_method(tmp_path):
+    runs = [table.load_seed_run(write_run(tmp_path, "gp2e", True, seed, [count]))
+            for seed, count in [(2, 10), (0, 5), (1, 0)]]
+    runs += [table.load_seed_run(write_run(tmp_path, "pointnet", False, seed, [0])) for seed in range(3)]
+    lines = table.success_table(runs).splitlines()
+    assert lines[0] == "| method | PickCube-v0 | Average |"
+    assert lines[2] == "| I: PointNet | 0.00 ± 0.00 | 0.00 ± 0.00 |"
+    assert lines[3] == "| IV: GP2E + two-stage | 0.10 ± 0.10 | 0.10 ± 0.10 |"
+
+    rows = table.runs_table(runs).splitlines()[2:]
+    gp2e_rows = [row for row in rows if row.startswith("| IV")]
+    assert [row.split(" | ")[2] for row in gp2e_rows] == ["0", "1", "2"]
+    assert "5/50 = 0.10 (0.04–0.21)" in gp2e_rows[0]
+    assert "v2, step 1,400, stage 1 | 2,030 | step 1,400 | 300 s / 600 s" in gp2e_rows[0]
+    assert "| none |" in rows[0]
+    assert "**0.10 ± 0.10**" in rows[-1] and "mean of 3" in rows[-1] and "301 ± 1 s / 610 ± 10 s" in rows[-1]
+
+
+def test_several_seed_lists_of_one_checkpoint_are_pooled(tmp_path):
+    run = table.load_seed_run(write_run(tmp_path, "gp2e", False, 0, [3, 5], episodes=20))
+    assert (run.successes, run.episodes, run.method) == (8, 40, "III: GP2E")
+
+
+def test_the_same_training_seed_twice_is_refused(tmp_path):
+    runs = [table.load_seed_run(write_run(tmp_path / name, "gp2e", True, 0, [1])) for name in ("a", "b")]
+    with pytest.raises(ConfigError, match="training seed 0"):
+        table.success_table(runs)
+
+
+def test_a_method_missing_a_task_is_refused(tmp_path):
+    runs = [table.load_seed_run(write_run(tmp_path, "gp2e", True, 0, [1], task=task))
+            for task in ("PickCube-v0", "Fill-v0")]
+    runs.append(table.load_seed_run(write_run(tmp_path, "pointnet", False, 0, [1])))
+    with pytest.raises(ConfigError, match="same tasks"):
+        table.success_table(runs)
+
+
+def test_unevaluated_run_is_one_line_naming_the_command_and_exit_2(tmp_path):
+    run_dir = write_run(tmp_path, "gp2e", True, 0, [1], evaluated=False)
+    out = tmp_path / "table.md"
+    result = subprocess.run([sys.executable, "-m", "evaluator.table", str(run_dir), "--markdown", str(out)],
+                            cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    message = result.stderr.strip()
+    assert len(message.splitlines()) == 1 and message.startswith("error: ")
+    assert f"python -m evaluator.main --checkpoint {run_dir / 'best.pt'}" in message
+    assert not out.exists()

@@ -98,6 +98,7 @@ class Run:
         from learner.data import open_training_source
         from learner.trainer import Trainer
 
+        self.started = time.perf_counter()
         self.config = config
         self.run_dir = run_dir
         self.checkpoints = run_dir / "checkpoints"
@@ -128,6 +129,8 @@ class Run:
         self.training_seconds = 0.0
         self.metrics_endpoint: str | None = None
         self.stop_signal: str | None = None
+        self.earlier_timing: dict[str, float] = self.state.get("timing", {})
+        self.state["sessions"] = self.state.get("sessions", 0) + 1
 
     def request_stop(self, signum: int, _frame) -> None:
         """First Ctrl-C / SIGTERM: stop after the current round; a second one interrupts at once."""
@@ -142,7 +145,16 @@ class Run:
         return {"version": 0, "submitted": [], "skipped_evals": 0}
 
     def _save_state(self) -> None:
+        self.state["timing"] = self.timing()
         write_atomically(self.state_path, json.dumps(self.state, indent=1))
+
+    def timing(self) -> dict[str, float]:
+        """Time counters over every process that worked on this run: state.json carries them across
+        --resume, so a resumed run's summary counts its earlier sessions too."""
+        now = {"training_seconds": self.training_seconds, "eval_handoff_seconds": self.eval_wait_seconds,
+               "loader_wait_seconds": getattr(self.source, "wait_seconds", 0.0),
+               "wall_seconds": time.perf_counter() - self.started}
+        return {key: self.earlier_timing.get(key, 0.0) + value for key, value in now.items()}
 
     def version_path(self, version: int) -> Path:
         return self.checkpoints / f"v{version:04d}.pt"
@@ -326,14 +338,14 @@ class Run:
             self.training_seconds += time.perf_counter() - iteration_started
         self.observe_finished()
 
-    def stall_fraction(self) -> float | None:
+    @staticmethod
+    def stall_fraction(timing: dict[str, float]) -> float | None:
         """Share of the training loop's wall time spent waiting for batches or on evaluation hand-off."""
-        if self.training_seconds <= 0:
+        if timing["training_seconds"] <= 0:
             return None
-        waited = getattr(self.source, "wait_seconds", 0.0) + self.eval_wait_seconds
-        return waited / self.training_seconds
+        return (timing["loader_wait_seconds"] + timing["eval_handoff_seconds"]) / timing["training_seconds"]
 
-    def finish(self, started: float) -> dict[str, Any]:
+    def finish(self) -> dict[str, Any]:
         best = self.controller.best
         best_path = None
         if best is not None and self.version_path(best.version).is_file():
@@ -341,6 +353,8 @@ class Run:
             shutil.copyfile(self.version_path(best.version), best_path)
         history = self.controller.history
         switch = next((r for r in history if r["decision"]["action"] == "switch_to_stage_two"), None)
+        self._save_state()
+        timing = self.timing()
         summary = {
             "task": self.config.env.task,
             "backbone": self.config.policy.backbone,
@@ -356,12 +370,13 @@ class Run:
             "evaluations": len(history),
             "skipped_evaluations": self.state["skipped_evals"],
             "actor_deaths": self.evaluator.total_deaths,
-            "loader_wait_seconds": getattr(self.source, "wait_seconds", None),
-            "eval_handoff_seconds": self.eval_wait_seconds,
-            "training_seconds": self.training_seconds,
-            "learner_stall_fraction": self.stall_fraction(),
+            "loader_wait_seconds": timing["loader_wait_seconds"],
+            "eval_handoff_seconds": timing["eval_handoff_seconds"],
+            "training_seconds": timing["training_seconds"],
+            "learner_stall_fraction": self.stall_fraction(timing),
             "metrics_endpoint": self.metrics_endpoint,
-            "wall_seconds": time.perf_counter() - started,
+            "wall_seconds": timing["wall_seconds"],
+            "sessions": self.state["sessions"],
         }
         write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=1))
         return summary
@@ -423,7 +438,6 @@ def main(argv: list[str] | None = None) -> int:
     from actors.ray_work import connect_ray
 
     connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)
-    started = time.perf_counter()
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     try:
@@ -445,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
             run.drop_rounds_after_checkpoint()
             run.resubmit_unfinished()
         run.train()
-        summary = run.finish(started)
+        summary = run.finish()
     finally:
         run.close()
     from evaluator.report import write_report

@@ -152,6 +152,7 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     decided = read_jsonl(run_dir / "controller.jsonl")
     assert all(isinstance(record["result"]["mean_return"], float) for record in decided)
     stopped_at = summary["steps"]
+    first_session = summary
 
     refused = learner("--resume", str(run_dir), "--set", "trainer.batch_size=8")
     assert refused.returncode == 2 and "trainer.batch_size cannot change in a resumed run" in refused.stderr
@@ -162,3 +163,6 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     assert steps == list(range(10, stopped_at + 21, 10))
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["steps"] == stopped_at + 20 and summary["stopped_by_signal"] is None
+    assert summary["sessions"] == 2 and first_session["sessions"] == 1
+    for counter in ("training_seconds", "wall_seconds"):
+        assert summary[counter] > first_session[counter], f"{counter} restarted from zero on --resume"

@@ -198,6 +198,7 @@ class Controller:
         self._updates_per_round = updates_per_round
         self._stage = 1
         self._stopped = False
+        self._stopped_by_budget = False
         self._peak: EvalResult | None = None
         self._best: EvalResult | None = None
         self._evals_in_stage = 0
@@ -351,6 +352,7 @@ class Controller:
             return Decision("continue", f"stage {self._stage}: {progress}"), numbers
         if self._stage == 1 and config.two_stage:
             return self._switch(result, trigger), numbers
+        self._stopped_by_budget = trigger == self._budget_trigger(result)
         return self._stop(trigger), numbers
 
     def _describe_progress(
@@ -380,13 +382,10 @@ class Controller:
             )
         return text
 
-    def _trigger(self, result: EvalResult, numbers: dict[str, Any]) -> str | None:
-        """The reason the current stage ends at this result, or None."""
+    def _budget_trigger(self, result: EvalResult) -> str | None:
+        """Why the current stage's step budget ends it at this result, or None."""
         config = self.config
         if self._stage == 1:
-            forced_at = config.force_switch_at_eval
-            if forced_at is not None and self._evals_in_stage >= forced_at:
-                return f"forced by force_switch_at_eval={forced_at} at evaluation {self._evals_in_stage}"
             if config.stage_one_max_steps is not None and result.step >= config.stage_one_max_steps:
                 return f"stage-one step budget reached: step {result.step} >= {config.stage_one_max_steps}"
         elif config.stage_two_max_steps is not None:
@@ -396,6 +395,17 @@ class Controller:
                     f"stage-two step budget reached: {steps_in_stage} steps since the switch at step "
                     f"{self._stage_two_origin_step} (budget {config.stage_two_max_steps})"
                 )
+        return None
+
+    def _trigger(self, result: EvalResult, numbers: dict[str, Any]) -> str | None:
+        """The reason the current stage ends at this result, or None."""
+        config = self.config
+        forced_at = config.force_switch_at_eval
+        if self._stage == 1 and forced_at is not None and self._evals_in_stage >= forced_at:
+            return f"forced by force_switch_at_eval={forced_at} at evaluation {self._evals_in_stage}"
+        budget = self._budget_trigger(result)
+        if budget is not None:
+            return budget
         if self._evals_in_stage < config.min_evals or not self._learning_started():
             return None
         if self._consecutive_drops >= config.drop_k:
@@ -412,6 +422,21 @@ class Controller:
                 f"a new peak needed > {numbers['new_peak_above']:.2f})"
             )
         return None
+
+    def reopen_if_budget_raised(self) -> str:
+        """Undo a stop that only a step budget caused, once this controller's config (a resumed run's,
+        with raised budgets) lets the stage go on; plateau and drop stops stand. Says what it did."""
+        if not self._stopped:
+            return "not stopped"
+        last = self._last_by_stage.get(self._stage)
+        if not self._stopped_by_budget or last is None:
+            return "stopped by a plateau, a drop or a forced switch; that decision stands"
+        still = self._budget_trigger(last)
+        if still is not None:
+            key = "stage_one_max_steps" if self._stage == 1 else "stage_two_max_steps"
+            return f"still stopped: {still}; raise controller.{key} to train on"
+        self._stopped = self._stopped_by_budget = False
+        return f"reopened: stage {self._stage} continues past step {last.step} under the raised budget"
 
     def _learning_started(self) -> bool:
         return self._best is not None and self._best.success_rate > self.config.min_peak_success
@@ -490,6 +515,7 @@ class Controller:
             "format": STATE_FORMAT,
             "stage": self._stage,
             "stopped": self._stopped,
+            "stopped_by_budget": self._stopped_by_budget,
             "batch_size": self._batch_size,
             "updates_per_round": self._updates_per_round,
             "peak": plain(self._peak),
@@ -515,6 +541,7 @@ class Controller:
 
         self._stage = state["stage"]
         self._stopped = state["stopped"]
+        self._stopped_by_budget = state.get("stopped_by_budget", False)
         self._batch_size = state["batch_size"]
         self._updates_per_round = state["updates_per_round"]
         self._peak = result(state["peak"])

@@ -60,7 +60,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=__doc__.split("\n\n")[0].split(": ", 1)[1] + "\n\n" + __doc__.split("\n\n")[1],
         epilog="With no arguments it runs the CPU quickstart: PickCube-v0 (the canary task) with scripted\n"
-        "demos generated if absent, GP2E with two-stage fine-tuning, about 30 minutes on 2 cores.\n"
+        "demos generated if absent, GP2E with two-stage fine-tuning, 6 to 20 minutes on 2 cores.\n"
         "Presets for the paper's methods and tasks are in configs/.\n\n"
         "Config keys (TOML tables; set any of them with --set section.key=value):\n" + describe_keys(),
     )
@@ -70,8 +70,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config key, e.g. --set trainer.batch_size=64 (repeatable)")
     parser.add_argument("--resume", metavar="RUN_DIR",
-                        help="continue a crashed or stopped run from its last checkpoint and history; "
-                        "--set may extend its budgets: " + ", ".join(RESUMABLE_KEYS))
+                        help="continue a crashed, interrupted or finished run from its last checkpoint and "
+                        "history; --set may raise its budgets (a run the controller stopped at a step budget "
+                        "trains on once that budget is raised): " + ", ".join(RESUMABLE_KEYS))
     parser.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     parser.add_argument("--run-dir", help="exact run directory (default: run.out_dir/run.name-TIMESTAMP)")
     return parser.parse_args(argv)
@@ -116,6 +117,9 @@ class Run:
         log_path = run_dir / "controller.jsonl"
         self.controller = Controller.resume(config.controller, config.trainer.batch_size,
                                             config.trainer.updates_per_round, log_path)
+        if self.controller.stopped:
+            outcome = self.controller.reopen_if_budget_raised()
+            print(f"[learner] the controller had stopped this run; {outcome}", flush=True)
         policy_spec = {"policy_config": to_dict(config.policy), "state_dim": self.source.state_dim,
                        "action_low": [float(x) for x in self.source.action_low],
                        "action_high": [float(x) for x in self.source.action_high]}

@@ -464,3 +464,47 @@ def test_without_returns_ties_go_to_the_earliest():
     driver = make_driver(episodes=10)
     driver.feed(0, 0, 0)
     assert driver.controller.best.version == 1
+
+
+def reopened_after_budget_stop(tmp_path, stopped_config: dict, resumed_config: dict, curve: tuple[int, ...]):
+    """Run ``curve`` under ``stopped_config`` into the log, then resume it from the log under
+    ``resumed_config``; returns the resumed controller and what reopening it said."""
+    log_path = tmp_path / "controller.jsonl"
+    driver = make_driver(episodes=10, log_path=log_path, **stopped_config)
+    assert actions(driver.feed(*curve))[-1] == "stop"
+    resumed = Controller.resume(ControllerConfig(**resumed_config), 256, 500, log_path)
+    assert resumed.stopped
+    return resumed, resumed.reopen_if_budget_raised(), driver.version
+
+
+def test_a_raised_stage_one_budget_reopens_a_run_stopped_at_its_budget(tmp_path):
+    stopped = {"stage_one_max_steps": 3 * STEPS_PER_EVAL, "two_stage": False}
+    raised = {**stopped, "stage_one_max_steps": 5 * STEPS_PER_EVAL}
+    controller, outcome, version = reopened_after_budget_stop(tmp_path, stopped, raised, (0, 0, 0))
+    assert not controller.stopped and outcome.startswith("reopened: stage 1 continues past step 1500")
+    driver = Driver(controller, episodes=10)
+    driver.version = version
+    assert actions(driver.feed(0, 0)) == ["continue", "stop"]
+    assert "stage-one step budget reached: step 2500 >= 2500" in controller.history[-1]["decision"]["reason"]
+    again = Controller.resume(ControllerConfig(**raised), 256, 500, tmp_path / "controller.jsonl")
+    assert again.reopen_if_budget_raised().startswith("still stopped") and again.stopped
+
+
+def test_a_raised_stage_two_budget_reopens_stage_two(tmp_path):
+    stopped = {"force_switch_at_eval": 1, "stage_two_max_steps": 2 * STEPS_PER_EVAL}
+    raised = {**stopped, "stage_two_max_steps": 4 * STEPS_PER_EVAL}
+    controller, outcome, _ = reopened_after_budget_stop(tmp_path, stopped, raised, (3, 3, 3))
+    assert controller.stage == 2 and not controller.stopped and "stage 2 continues" in outcome
+
+
+def test_an_unraised_budget_says_which_key_to_raise(tmp_path):
+    stopped = {"stage_one_max_steps": 3 * STEPS_PER_EVAL, "two_stage": False}
+    controller, outcome, _ = reopened_after_budget_stop(tmp_path, stopped, stopped, (0, 0, 0))
+    assert controller.stopped and "raise controller.stage_one_max_steps" in outcome
+
+
+def test_a_plateau_stop_stands_whatever_the_budgets(tmp_path):
+    stopped = {"patience": 2, "min_evals": 2, "two_stage": False}
+    raised = {**stopped, "stage_one_max_steps": 100 * STEPS_PER_EVAL}
+    controller, outcome, _ = reopened_after_budget_stop(tmp_path, stopped, raised, (5, 5, 5))
+    assert controller.stopped and "decision stands" in outcome

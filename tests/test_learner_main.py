@@ -88,6 +88,15 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     assert [sorted(r["seed"] for r in record["results"]) for record in standalone] == [
         [200_000, 200_001], [200_002, 200_003]]
 
+    stopped_at = summary["steps"]
+    extended = learner("--resume", str(run_dir), "--set", "controller.stage_two_max_steps=40")
+    assert extended.returncode == 0, extended.stderr[-3000:]
+    assert "reopened: stage 2 continues" in extended.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["steps"] > stopped_at and summary["final_stage"] == 2 and summary["sessions"] == 2
+    assert summary["stopped_by_controller"]
+    assert "budget 40" in read_jsonl(run_dir / "controller.jsonl")[-1]["decision"]["reason"]
+
 
 @pytest.mark.slow
 def test_killed_driver_resumes_without_gaps(canary_shards, tmp_path):

@@ -13,13 +13,19 @@ own. Three measurements tell these apart, on one process and one simulator (no R
 3. closed loop: episodes on the demo seeds and on unseen seeds, with the task's own progress
    signals from ManiSkill2's ``info`` (minimum and final value of every numeric entry) and, for
    tasks with a rigid object (PickCube-v0), the fraction of steps the gripper holds it and the
-   object's distance to the goal.
+   object's distance to the goal;
+4. attention (GP2E only): on stored observations, how Eq. 4's softmax spreads over the points
+   (entropy against a uniform spread, effective points, distance to the attended points), how much
+   of the logits' spread comes from the content term and how much from the position bias, and the
+   share of attention on goal points; the same numbers for a freshly initialised network show what
+   training changed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,8 +35,10 @@ import numpy as np
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
+from common.envs.observation import GOAL_RGB
 
 UNSEEN_SEED_BASE = 200_000
+ATTENTION_OBSERVATIONS = 32
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -63,6 +71,64 @@ def open_loop(policy, blocks) -> dict[str, Any]:
     return {"transitions": int(demo.shape[0]), "mse": float(((predicted - demo) ** 2).mean()),
             "mse_per_dim": [round(float(x), 5) for x in ((predicted - demo) ** 2).mean(0)],
             "action_variance_per_dim": [round(float(x), 5) for x in demo.var(0)]}
+
+
+def attention_spread(backbone, xyz, rgb) -> dict[str, float]:
+    """Eq. 4's attention on a batch of observations: softmax entropy, logit spreads, attended distance."""
+    import torch
+
+    content, bias = backbone.attention_logits(xyz, rgb)
+    weights = (content + bias).softmax(dim=-1)  # (B, H, N, N)
+    entropy = -(weights * weights.clamp_min(1e-30).log()).sum(-1)
+    distance = torch.cdist(xyz, xyz)[:, None]  # (B, 1, N, N)
+    goal = (rgb == GOAL_RGB).all(-1).float()  # (B, N)
+    spread = {"entropy_over_uniform": float(entropy.mean() / math.log(xyz.shape[1])),
+              "effective_points": float(entropy.exp().mean()),
+              "largest_weight": float(weights.amax(-1).mean()),
+              "content_logit_std": float(content.std(-1).mean()),
+              "bias_logit_std": float(bias.std(-1).mean()),
+              "attended_distance_m": float((weights * distance).sum(-1).mean()),
+              "mean_point_distance_m": float(distance.mean())}
+    if goal.any():
+        spread["goal_point_share"] = float(goal.mean())
+        spread["goal_attention_share"] = float((weights * goal[:, None, None, :]).sum(-1).mean())
+    return spread
+
+
+def attention(payload, policy, blocks, observations: int) -> dict[str, Any] | None:
+    """attention_spread of the checkpoint's GP2E and of the same network freshly initialised (seed 0)."""
+    import torch
+
+    from common.config import from_dict
+    from common.policy import GP2E, PolicyConfig
+
+    if not isinstance(policy.backbone, GP2E):
+        return None
+    xyz = np.concatenate([block.xyz for block in blocks]).astype(np.float32)
+    rgb = np.concatenate([block.rgb for block in blocks]).astype(np.float32)
+    chosen = np.linspace(0, len(xyz) - 1, min(observations, len(xyz))).round().astype(int)
+    xyz_batch, rgb_batch = torch.from_numpy(xyz[chosen]), torch.from_numpy(rgb[chosen])
+    torch.manual_seed(0)
+    initial = GP2E(from_dict(PolicyConfig, payload["policy_config"]).gp2e).eval()
+    return {"observations": len(chosen),
+            "trained": attention_spread(policy.backbone, xyz_batch, rgb_batch),
+            "initial": attention_spread(initial, xyz_batch, rgb_batch)}
+
+
+def describe_attention(report: dict[str, Any]) -> str:
+    lines = [f"attention on {report['observations']} demo observations (Eq. 4, mean over queries):"]
+    for name in ("trained", "initial"):
+        spread = report[name]
+        line = (f"  {name}: entropy {spread['entropy_over_uniform']:.3f} of uniform, "
+                f"{spread['effective_points']:.1f} effective points, largest weight "
+                f"{spread['largest_weight']:.3f}; logit std content {spread['content_logit_std']:.3f}, "
+                f"bias {spread['bias_logit_std']:.3f}; attended points {spread['attended_distance_m']:.3f} m "
+                f"away (all points {spread['mean_point_distance_m']:.3f} m)")
+        if "goal_attention_share" in spread:
+            line += (f"; goal points get {spread['goal_attention_share']:.3f} of the attention "
+                     f"({spread['goal_point_share']:.3f} of the points)")
+        lines.append(line)
+    return "\n".join(lines)
 
 
 def parity(env, block, seed: int) -> dict[str, Any]:
@@ -159,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
                   "parity": [parity(env, block, seed)
                              for block, seed in zip(blocks, demo_seeds, strict=True)],
                   "open_loop": open_loop(policy, blocks),
+                  "attention": attention(payload, policy, blocks, ATTENTION_OBSERVATIONS),
                   "demo_seeds": [closed_loop(env, policy, seed, args.max_episode_steps)
                                  for seed in demo_seeds],
                   "unseen_seeds": [closed_loop(env, policy, UNSEEN_SEED_BASE + index, args.max_episode_steps)
@@ -175,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     loop = report["open_loop"]
     print(f"open loop on {loop['transitions']} demo transitions: MSE {loop['mse']:.5f}\n"
           f"  per dimension {loop['mse_per_dim']}\n  action variance {loop['action_variance_per_dim']}")
+    if report["attention"] is not None:
+        print(describe_attention(report["attention"]))
     for name in ("demo_seeds", "unseen_seeds"):
         print(f"closed loop, {name.replace('_', ' ')}:")
         for episode in report[name]:

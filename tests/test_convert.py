@@ -249,7 +249,8 @@ def test_diagnose_finds_the_shards_and_the_live_env_in_agreement(pick_demos: Pat
     loader = LoaderConfig(val_fraction=0.5, prefetch=False)
     with ShardBatchSource([pick_shards], seed=0, config=loader) as source:
         trainer = Trainer(TrainerConfig(batch_size=8, updates_per_round=1),
-                          PolicyConfig(backbone="pointnet"), source, "cpu", seed=0)
+                          PolicyConfig(backbone="gp2e"), source, "cpu", seed=0)
+        trainer.train_round()
         trainer.metadata = {"env": to_dict(EnvConfig(task="PickCube-v0", sim_device="cpu",
                                                      n_points=meta.n_points, obs_frame=meta.obs_frame))}
         checkpoint = trainer.save(tmp_path / "policy.pt")
@@ -267,3 +268,11 @@ def test_diagnose_finds_the_shards_and_the_live_env_in_agreement(pick_demos: Pat
     assert [e["seed"] for e in report["unseen_seeds"]] == [200_000, 200_001]
     assert all(e["steps"] == 3 and 0 <= e["grasped_fraction"] <= 1 and "obj_to_goal_m" in e["signals"]
                for e in report["unseen_seeds"])
+    attention = report["attention"]
+    transitions = report["open_loop"]["transitions"]
+    assert attention["observations"] == min(diagnose.ATTENTION_OBSERVATIONS, transitions)
+    for spread in (attention["trained"], attention["initial"]):
+        assert 0 < spread["entropy_over_uniform"] <= 1 + 1e-6
+        assert 1 <= spread["effective_points"] <= meta.n_points
+        assert 0 < spread["attended_distance_m"] and 0 < spread["mean_point_distance_m"]
+    assert attention["trained"]["content_logit_std"] != attention["initial"]["content_logit_std"]

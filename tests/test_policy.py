@@ -166,6 +166,24 @@ def test_gp2e_attention_is_not_degenerate(position_bias):
         )
 
 
+@pytest.mark.parametrize("position_bias", ["fourier", "mlp", "none"])
+def test_attention_logits_for_inspection_reproduce_the_attended_features(position_bias):
+    """softmax(content + bias) V from attention_logits equals the G the model computes, so what
+    evaluator.diagnose reports about the attention is the attention that was trained."""
+    torch.manual_seed(0)
+    model = GP2E(GP2EConfig(position_bias=position_bias, num_heads=2, key_dim=8, value_dim=8, query_chunk=7))
+    batch = make_batch(2, 29)
+    content, bias = model.attention_logits(batch["xyz"], batch["rgb"])
+    assert content.shape == bias.shape == (2, 2, 29, 29)
+    assert (bias.abs().sum() > 0) == (position_bias != "none")
+    with torch.no_grad():
+        c, _ = model.fused_and_p4(batch["xyz"], batch["rgb"])
+        values = model._heads(model.value(c))
+        expected, _ = model.encode_points(batch["xyz"], batch["rgb"])
+    attended = ((content + bias).softmax(dim=-1) @ values).transpose(1, 2).flatten(2)
+    torch.testing.assert_close(attended, expected, atol=1e-5, rtol=1e-4)
+
+
 def test_gp2e_rejects_bad_options_by_key():
     with pytest.raises(ConfigError, match="key_dim"):
         from_dict(PolicyConfig, {"backbone": "gp2e", "gp2e": {"key_dim": 30, "num_heads": 4}})

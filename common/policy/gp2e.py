@@ -192,17 +192,34 @@ class GP2E(nn.Module):
             g = fused_attention(q, k, v, self.scale)
         return g.transpose(1, 2).flatten(2)
 
-    def encode_points(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-point G (B, N, value_dim) and P4 (B, N, 512), before the max of Eq. 3."""
+    def fused_and_p4(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """C of Eq. 2 (queries and values) and P4 (keys, and the other half of Eq. 3's max)."""
         p1 = point_features(xyz, rgb)
         p2 = self.p2(p1)
         p3 = self.p3(p2)
         p4 = self.p4(p3)
         if self.config.fusion == "p1_p2_p3":
-            c = torch.cat([p1, p2, p3], dim=-1)
-        else:
-            c = torch.cat([p2, p3, p4], dim=-1)
+            return torch.cat([p1, p2, p3], dim=-1), p4
+        return torch.cat([p2, p3, p4], dim=-1), p4
+
+    def encode_points(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point G (B, N, value_dim) and P4 (B, N, 512), before the max of Eq. 3."""
+        c, p4 = self.fused_and_p4(xyz, rgb)
         return self.attention(c, p4, xyz), p4
+
+    @torch.no_grad()
+    def attention_logits(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 4's logits as explicit (B, H, N, N) tensors: the content term Q K^T / sqrt(d_k) and the
+        position bias B (zeros without one). For inspecting what the attention learned, not for training."""
+        c, p4 = self.fused_and_p4(xyz, rgb)
+        content = self._heads(self.query(c)) @ self._heads(self.key(p4)).transpose(-1, -2) * self.scale
+        if isinstance(self.position_bias, FourierRelativeBias):
+            bias = self.position_bias.dense(xyz)
+        elif isinstance(self.position_bias, MLPRelativeBias):
+            bias = self.position_bias(xyz, xyz)
+        else:
+            bias = torch.zeros_like(content)
+        return content, bias.to(content.dtype)
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
         g, p4 = self.encode_points(xyz, rgb)

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Longer canary training: copies of the 2,000-step Methods I and III runs of one training seed, trained
 # on to STEPS by --resume with raised budgets, then the 50-episode evaluation of each chosen checkpoint.
-# Usage: bash docs/results/run_canary_long.sh [STEPS] [TRAINING_SEED]   (default: 6000 0)
+# Usage: bash docs/results/run_canary_long.sh [STEPS] [TRAINING_SEED]   (default: 4000 0)
 # Needs the finished runs of run_canary.sh for that seed; reruns skip what is finished.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 PY=.venv/bin/python
-STEPS=${1:-6000}
+STEPS=${1:-4000}
 SEED=${2:-0}
 
 for method in I III; do

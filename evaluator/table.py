@@ -4,8 +4,9 @@ Each RUN_DIR is a finished ``python -m learner.main`` run whose chosen checkpoin
 with ``python -m evaluator.main --checkpoint RUN_DIR/best.pt --json RUN_DIR/eval_best.json``. Runs are
 grouped by method (backbone and two-stage flag, named after the paper's ablation) and task. The first
 table gives success mean ± std over each group's training seeds; the second one row per run: its
-success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch and the
-wall times. Nothing is re-evaluated, so the tables are exactly the numbers the runs wrote.
+success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch, the last
+validation loss and the wall times. Nothing is re-evaluated, so the tables are exactly the numbers
+the runs wrote.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
+from common.jsonl import read_jsonl
 from evaluator.stats import format_mean_std, format_table, wilson_interval
 
 DEFAULT_EVAL_FILE = "eval_best.json"
@@ -45,6 +47,7 @@ class SeedRun:
     switch_step: int | None
     training_seconds: float
     wall_seconds: float
+    last_validation_loss: float | None
 
     @property
     def success_rate(self) -> float:
@@ -73,13 +76,16 @@ def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> Se
     if not evaluations:
         raise ConfigError(f"{run_dir / eval_file} holds no evaluation; rerun python -m evaluator.main")
     switch = summary.get("stage_switch") or {}
+    losses = [record["validation_loss"] for record in read_jsonl(run_dir / "train.jsonl")
+              if record.get("validation_loss") is not None]
     return SeedRun(run_dir=run_dir, task=config["env"]["task"], method=method_name(config),
                    seed=int(config["run"]["seed"]),
                    successes=sum(record["successes"] for record in evaluations),
                    episodes=sum(record["episodes"] for record in evaluations),
                    chosen=summary.get("best") or {}, steps=int(summary["steps"]),
                    switch_step=switch.get("at_step"), training_seconds=float(summary["training_seconds"]),
-                   wall_seconds=float(summary["wall_seconds"]))
+                   wall_seconds=float(summary["wall_seconds"]),
+                   last_validation_loss=losses[-1] if losses else None)
 
 
 def group_runs(runs: list[SeedRun]) -> dict[str, dict[str, list[SeedRun]]]:
@@ -115,7 +121,7 @@ def describe_checkpoint(chosen: dict) -> str:
 def runs_table(runs: list[SeedRun]) -> str:
     """One row per run, then the mean over seeds for each method and task."""
     lines = ["| method | task | training seed | success (95% CI) | chosen checkpoint | steps | stage switch "
-             "| training / whole run |", "|---" * 8 + "|"]
+             "| last validation loss | training / whole run |", "|---" * 9 + "|"]
     for method, per_task in group_runs(runs).items():
         for task, seeds in per_task.items():
             for run in seeds:
@@ -123,13 +129,17 @@ def runs_table(runs: list[SeedRun]) -> str:
                 switch = "none" if run.switch_step is None else f"step {run.switch_step:,}"
                 success = f"{run.successes}/{run.episodes} = {run.success_rate:.2f} ({low:.2f}–{high:.2f})"
                 checkpoint = describe_checkpoint(run.chosen)
+                loss = "n/a" if run.last_validation_loss is None else f"{run.last_validation_loss:.4f}"
+                times = f"{run.training_seconds:,.0f} s / {run.wall_seconds:,.0f} s"
                 lines.append(f"| {method} | {task} | {run.seed} | {success} | {checkpoint} | {run.steps:,} "
-                             f"| {switch} | {run.training_seconds:,.0f} s / {run.wall_seconds:,.0f} s |")
+                             f"| {switch} | {loss} | {times} |")
             rates = [run.success_rate for run in seeds]
             training = format_mean_std([run.training_seconds for run in seeds], digits=0)
             wall = format_mean_std([run.wall_seconds for run in seeds], digits=0)
+            known = [run.last_validation_loss for run in seeds if run.last_validation_loss is not None]
+            loss = format_mean_std(known, digits=4) if known else "n/a"
             lines.append(f"| **{method}** | {task} | mean of {len(seeds)} | **{format_mean_std(rates)}** "
-                         f"| | | | {training} s / {wall} s |")
+                         f"| | | | {loss} | {training} s / {wall} s |")
     return "\n".join(lines)
 
 

@@ -30,6 +30,9 @@ def write_run(root: Path, backbone: str, two_stage: bool, seed: int, successes: 
                "best": {"version": 2, "step": 1400, "stage": 1, "successes": 0, "episodes": 10},
                "stage_switch": {"at_version": 2, "at_step": 1400} if two_stage else None}
     (run_dir / "summary.json").write_text(json.dumps(summary))
+    rounds = [{"step": 100, "validation_loss": 0.05}, {"step": 200, "validation_loss": 0.01 + seed / 1000},
+              {"step": 300, "validation_loss": None}]
+    (run_dir / "train.jsonl").write_text("".join(json.dumps(record) + "\n" for record in rounds))
     if evaluated:
         records = [{"version": index + 1, "successes": count, "episodes": episodes}
                    for index, count in enumerate(successes)]
@@ -50,9 +53,10 @@ def test_mean_and_std_over_training_seeds_per_method(tmp_path):
     gp2e_rows = [row for row in rows if row.startswith("| IV")]
     assert [row.split(" | ")[2] for row in gp2e_rows] == ["0", "1", "2"]
     assert "5/50 = 0.10 (0.04–0.21)" in gp2e_rows[0]
-    assert "v2, step 1,400, stage 1 | 2,030 | step 1,400 | 300 s / 600 s" in gp2e_rows[0]
+    assert "v2, step 1,400, stage 1 | 2,030 | step 1,400 | 0.0100 | 300 s / 600 s" in gp2e_rows[0]
     assert "| none |" in rows[0]
-    assert "**0.10 ± 0.10**" in rows[-1] and "mean of 3" in rows[-1] and "301 ± 1 s / 610 ± 10 s" in rows[-1]
+    assert "**0.10 ± 0.10**" in rows[-1] and "mean of 3" in rows[-1]
+    assert "| 0.0110 ± 0.0010 | 301 ± 1 s / 610 ± 10 s |" in rows[-1]
 
 
 def test_several_seed_lists_of_one_checkpoint_are_pooled(tmp_path):

@@ -52,6 +52,13 @@ logger = logging.getLogger(__name__)
 
 Action = Literal["continue", "switch_to_stage_two", "stop"]
 STATE_FORMAT = 1
+BUDGET_STOP_WORDS = "step budget reached"
+
+
+def stop_was_a_budget(history: list[dict[str, Any]]) -> bool:
+    """For decision logs written before ``stopped_by_budget`` was recorded: read it off the stop's reason."""
+    stops = [record for record in history if record["decision"]["action"] == "stop"]
+    return bool(stops) and BUDGET_STOP_WORDS in stops[0]["decision"]["reason"]
 
 
 @dataclass
@@ -541,7 +548,8 @@ class Controller:
 
         self._stage = state["stage"]
         self._stopped = state["stopped"]
-        self._stopped_by_budget = state.get("stopped_by_budget", False)
+        self._stopped_by_budget = state.get("stopped_by_budget",
+                                            self._stopped and stop_was_a_budget(state["history"]))
         self._batch_size = state["batch_size"]
         self._updates_per_round = state["updates_per_round"]
         self._peak = result(state["peak"])

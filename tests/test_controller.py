@@ -508,3 +508,16 @@ def test_a_plateau_stop_stands_whatever_the_budgets(tmp_path):
     raised = {**stopped, "stage_one_max_steps": 100 * STEPS_PER_EVAL}
     controller, outcome, _ = reopened_after_budget_stop(tmp_path, stopped, raised, (5, 5, 5))
     assert controller.stopped and "decision stands" in outcome
+
+
+def test_a_log_from_before_stopped_by_budget_reopens_by_its_stop_reason(tmp_path):
+    stopped = {"stage_one_max_steps": 3 * STEPS_PER_EVAL, "two_stage": False}
+    log_path = tmp_path / "controller.jsonl"
+    assert actions(make_driver(episodes=10, log_path=log_path, **stopped).feed(0, 0, 0))[-1] == "stop"
+    records = read_log(log_path)
+    for record in records:
+        del record["state"]["stopped_by_budget"]
+    log_path.write_text("".join(json.dumps(record) + "\n" for record in records))
+    raised = ControllerConfig(**{**stopped, "stage_one_max_steps": 5 * STEPS_PER_EVAL})
+    controller = Controller.resume(raised, 256, 500, log_path)
+    assert controller.reopen_if_budget_raised().startswith("reopened") and not controller.stopped

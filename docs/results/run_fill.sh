@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The Fill-v0 measurement of docs/results.md: 10 scripted demos, conversion, GP2E, 4 evaluation episodes.
 # Usage: bash docs/results/run_fill.sh   (reruns skip what is finished and resume an interrupted run)
+# Then the run is trained on from 1,500 to 3,000 steps in a copy (see the end).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 PY=.venv/bin/python
@@ -16,4 +17,14 @@ if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
 elif [ ! -f "$run/summary.json" ]; then
   $PY -m learner.main --run-dir "$run" --config configs/methods/method_III.toml \
     --config configs/results/fill.toml --set metrics.enabled=false
+fi
+
+# The same run trained on to 3,000 steps: a copy, resumed with raised budgets, evaluated at its end.
+long=runs/results/fill-3000-method_III-seed0
+if [ ! -d "$long" ]; then
+  cp -r "$run" "$long.tmp"
+  mv "$long.tmp" "$long"
+fi
+if [ "$($PY -c "import json,sys; print(json.load(open(sys.argv[1]))['steps'])" "$long/summary.json")" -lt 3000 ]; then
+  $PY -m learner.main --resume "$long" --set run.max_steps=3000 --set controller.stage_one_max_steps=3000
 fi

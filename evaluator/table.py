@@ -20,7 +20,7 @@ from pathlib import Path
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
-from common.jsonl import read_jsonl
+from evaluator.report import RunRecords
 from evaluator.stats import format_mean_std, format_table, wilson_interval
 
 DEFAULT_EVAL_FILE = "eval_best.json"
@@ -59,27 +59,23 @@ def method_name(config: dict) -> str:
     return METHOD_NAMES.get((backbone, bool(config["controller"]["two_stage"])), backbone)
 
 
-def read_json(path: Path, missing_hint: str):
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: {missing_hint}")
-    return json.loads(path.read_text())
-
-
 def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> SeedRun:
-    run_dir = Path(run_dir)
-    config = read_json(run_dir / "config.json", "pass a run directory of python -m learner.main")
-    summary = read_json(run_dir / "summary.json",
-                        f"the run has not finished; finish it with python -m learner.main --resume {run_dir}")
-    evaluations = read_json(run_dir / eval_file,
-                            f"evaluate it first: python -m evaluator.main --checkpoint {run_dir / 'best.pt'} "
-                            f"--json {run_dir / eval_file}")
+    run = RunRecords.load(run_dir)
+    run_dir, summary = run.run_dir, run.summary
+    if summary is None:
+        raise FileNotFoundError(f"{run_dir / 'summary.json'} does not exist: the run has not finished; "
+                                f"finish it with python -m learner.main --resume {run_dir}")
+    eval_path = run_dir / eval_file
+    if not eval_path.is_file():
+        raise FileNotFoundError(f"{eval_path} does not exist: evaluate it first: python -m evaluator.main "
+                                f"--checkpoint {run_dir / 'best.pt'} --json {eval_path}")
+    evaluations = json.loads(eval_path.read_text())
     if not evaluations:
-        raise ConfigError(f"{run_dir / eval_file} holds no evaluation; rerun python -m evaluator.main")
+        raise ConfigError(f"{eval_path} holds no evaluation; rerun python -m evaluator.main")
     switch = summary.get("stage_switch") or {}
-    losses = [record["validation_loss"] for record in read_jsonl(run_dir / "train.jsonl")
-              if record.get("validation_loss") is not None]
-    return SeedRun(run_dir=run_dir, task=config["env"]["task"], method=method_name(config),
-                   seed=int(config["run"]["seed"]),
+    losses = [record["validation_loss"] for record in run.rounds if record.get("validation_loss") is not None]
+    return SeedRun(run_dir=run_dir, task=run.task, method=method_name(run.config),
+                   seed=int(run.config["run"]["seed"]),
                    successes=sum(record["successes"] for record in evaluations),
                    episodes=sum(record["episodes"] for record in evaluations),
                    chosen=summary.get("best") or {}, steps=int(summary["steps"]),

@@ -69,6 +69,7 @@ class ConversionPlan:
     sim_device: str = "auto"
     n_points: int = 1200
     obs_frame: str = "ee"
+    goal_points: int = 0
     level_dir: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     always_twin: bool = False  # run ManiSkill2's own conversion with its twin even where nothing reads it
@@ -115,6 +116,10 @@ class ConvertedEpisode:
     points_per_obs: int
     action_low: np.ndarray
     action_high: np.ndarray
+    goal_cloud: bool = False
+    goal_points: int = 0  # goal-marker points the cloud actually carries (0 where the task has no goal_pos)
+    state_layout: tuple[tuple[str, int], ...] = ()
+    action_layout: tuple[tuple[str, int], ...] = ()
 
     @property
     def n_transitions(self) -> int:
@@ -166,8 +171,8 @@ class ConversionWorker:
         try:
             self.env = make_env(EnvConfig(
                 task=plan.task, control_mode=plan.target_mode, sim_device=plan.sim_device,
-                n_points=plan.n_points, obs_frame=plan.obs_frame, level_dir=plan.level_dir,
-                env_kwargs=dict(plan.env_kwargs),
+                n_points=plan.n_points, obs_frame=plan.obs_frame, goal_points=plan.goal_points,
+                level_dir=plan.level_dir, env_kwargs=dict(plan.env_kwargs),
             ))
             if plan.needs_twin:
                 self.twin = make_raw_env(EnvConfig(
@@ -183,6 +188,8 @@ class ConversionWorker:
         started = time.perf_counter()
         self._restore(self.env, episode)
         first_obs = self.env.observe()
+        extra = self.env.last_raw_obs.get("extra", {})
+        state_layout = tuple(self.env.state_layout())
         recorder = _StepRecorder(self.env, first_obs)
         if self.twin is not None:
             self._restore(self.twin, episode)
@@ -205,6 +212,10 @@ class ConversionWorker:
             points_per_obs=int(first_obs["xyz"].shape[0]),
             action_low=np.asarray(self.env.action_space.low, dtype=np.float32),
             action_high=np.asarray(self.env.action_space.high, dtype=np.float32),
+            goal_cloud="target_points" in extra,
+            goal_points=self.plan.goal_points if "goal_pos" in extra else 0,
+            state_layout=state_layout,
+            action_layout=tuple(self.env.action_layout()),
         )
 
     @staticmethod
@@ -326,6 +337,7 @@ def convert(
     task: str | None = None,
     n_points: int = 1200,
     obs_frame: str = "ee",
+    goal_points: int = 0,
     control_mode: str = DEFAULT_CONTROL_MODE,
     sim_device: str = "auto",
     level_dir: str | None = None,
@@ -344,6 +356,8 @@ def convert(
         raise ConfigError(f"--workers must be at least 1, got {workers}")
     if n_points < 1:
         raise ConfigError(f"--n-points must be at least 1, got {n_points}")
+    if goal_points < 0:
+        raise ConfigError(f"--goal-points must not be negative, got {goal_points}")
     out_dir = Path(out_dir)
     demos = open_demos(demos_path, expect_env_id=task)
     try:
@@ -353,7 +367,8 @@ def convert(
         check_conversion(demos.control_mode, control_mode)
         plan = ConversionPlan(
             task=demos.env_id, source_mode=demos.control_mode, target_mode=control_mode,
-            sim_device=sim_device, n_points=n_points, obs_frame=obs_frame, level_dir=level_dir,
+            sim_device=sim_device, n_points=n_points, obs_frame=obs_frame, goal_points=goal_points,
+            level_dir=level_dir,
             env_kwargs={k: v for k, v in demos.env_kwargs.items() if k not in _OWN_ENV_KWARGS},
         )
         EnvConfig(task=plan.task, sim_device=sim_device, obs_frame=obs_frame)
@@ -391,6 +406,8 @@ def _resume_writer(
     asked = {"task": plan.task, "control_mode": plan.target_mode, "obs_frame": plan.obs_frame,
              "n_points": plan.n_points, "source": source}
     differing = [key for key, value in asked.items() if getattr(meta, key) != value]
+    if (meta.goal_points > 0) != (plan.goal_points > 0):
+        differing.append("goal_points")
     if differing:
         raise ShardError(
             f"{out_dir} already holds a conversion with other settings ({', '.join(differing)} differ); "
@@ -426,7 +443,8 @@ def _run(demos, plan, source, todo, writer, workers, address, transitions_per_sh
                 task=plan.task, control_mode=plan.target_mode, obs_frame=plan.obs_frame,
                 n_points=plan.n_points, state_dim=result.state_dim, action_dim=len(result.action_low),
                 action_low=tuple(result.action_low), action_high=tuple(result.action_high),
-                goal_cloud=result.points_per_obs == 2 * plan.n_points, source=source,
+                goal_cloud=result.goal_cloud, source=source, goal_points=result.goal_points,
+                state_layout=result.state_layout, action_layout=result.action_layout,
             )
             writer = DatasetWriter(out_dir, meta, transitions_per_shard=transitions_per_shard)
         if result.success:
@@ -482,7 +500,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=2, help="parallel workers, one simulator each")
     parser.add_argument("--task", default=None, help="expected env id; demos of another task are refused "
                         "(default: the demo file's env id)")
-    parser.add_argument("--n-points", type=int, default=1200, help="points per cloud (default 1200)")
+    parser.add_argument("--n-points", type=int, default=1200,
+                        help="points stored per cloud (default 1200); store more than the policy uses "
+                        "(env.n_points) and the loader draws a fresh subset for every batch")
+    parser.add_argument("--goal-points", type=int, default=0,
+                        help="points marking the goal position, appended to each cloud on tasks with a "
+                        "goal_pos (PickCube-v0); default 0")
     parser.add_argument("--frame", default="ee", choices=["ee", "base", "world"],
                         help="observation frame of the clouds (default ee)")
     parser.add_argument("--control-mode", default=DEFAULT_CONTROL_MODE,
@@ -501,7 +524,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = convert(
             args.demos, args.out, workers=args.workers, task=args.task, n_points=args.n_points,
-            obs_frame=args.frame, control_mode=args.control_mode, sim_device=args.sim_device,
+            obs_frame=args.frame, goal_points=args.goal_points, control_mode=args.control_mode,
+            sim_device=args.sim_device,
             level_dir=args.level_dir, address=args.address,
         )
     except (DemoError, ShardError) as exc:

@@ -26,7 +26,7 @@ from typing import Any
 import h5py
 
 from actors.experts import EXPERT_TASKS, make_expert
-from actors.experts.base import SOURCE_CONTROL_MODE, RecordedEpisode, record_episode
+from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, RecordedEpisode, record_episode
 from actors.ray_work import EpisodeDispatcher, connect_ray
 from common.atomic import write_atomically
 from common.cli import run_cli
@@ -42,10 +42,12 @@ REPORT_FILE = "generation.json"
 class ExpertWorker:
     """One simulator and one expert; ``run(seed)`` records one episode (a Ray actor in ``generate``)."""
 
-    def __init__(self, task: str, sim_device: str, max_steps: int | None, keep_failed: bool):
+    def __init__(self, task: str, sim_device: str, max_steps: int | None, keep_failed: bool,
+                 success_hold: int = SUCCESS_HOLD_STEPS):
         self.config = EnvConfig(task=task, control_mode=SOURCE_CONTROL_MODE, sim_device=sim_device)
         self.max_steps = max_steps
         self.keep_failed = keep_failed
+        self.success_hold = success_hold
         self.env = None
 
     def start(self) -> tuple[int, str | None]:
@@ -57,7 +59,8 @@ class ExpertWorker:
         return os.getpid(), None
 
     def run(self, seed: int) -> RecordedEpisode:
-        return record_episode(self.env, self.expert, seed, self.max_steps, self.keep_failed)
+        return record_episode(self.env, self.expert, seed, self.max_steps, self.keep_failed,
+                              self.success_hold)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -80,6 +83,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--max-steps", type=int, default=None,
                         help="cut episodes after this many steps (default: the task's time limit)")
     parser.add_argument("--keep-failed", action="store_true", help="keep unsuccessful episodes too")
+    parser.add_argument("--success-hold", type=int, default=SUCCESS_HOLD_STEPS,
+                        help="end an episode once success has held this many steps: the demo then shows "
+                        f"the policy how to stay at the goal (default {SUCCESS_HOLD_STEPS})")
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
     args = parser.parse_args(argv)
     for name in ("episodes", "workers"):
@@ -87,6 +93,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             raise ConfigError(f"--{name} must be at least 1, got {getattr(args, name)}")
     if args.max_steps is not None and args.max_steps < 1:
         raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    if args.success_hold < 1:
+        raise ConfigError(f"--success-hold must be at least 1, got {args.success_hold}")
     if args.seed < 0:
         raise ConfigError(f"--seed must not be negative, got {args.seed}")
     if args.task not in EXPERT_TASKS:
@@ -180,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     seeds = [args.seed + k for k in range(args.episodes)]
     settings = {
-        "task": args.task, "seeds": seeds, "max_steps": args.max_steps, "keep_failed": args.keep_failed
+        "task": args.task, "seeds": seeds, "max_steps": args.max_steps, "keep_failed": args.keep_failed,
+        "success_hold": args.success_hold,
     }
     parts = PartStore(out_dir, settings)
     todo = [seed for seed in seeds if parts.outcome(seed) is None]
@@ -218,7 +227,8 @@ def _run_workers(args: argparse.Namespace, parts: PartStore, todo: list[int], to
     connect_ray(args.address, num_cpus=args.workers)
     worker_class = ray.remote(num_cpus=1)(ExpertWorker)
     dispatcher = EpisodeDispatcher(
-        lambda: worker_class.remote(args.task, args.sim_device, args.max_steps, args.keep_failed),
+        lambda: worker_class.remote(args.task, args.sim_device, args.max_steps, args.keep_failed,
+                                    args.success_hold),
         n_workers=min(args.workers, len(todo)),
         method="run",
     )

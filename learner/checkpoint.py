@@ -9,10 +9,14 @@ the restricted unpickler can read it and a checkpoint can never run code on load
 ``metadata`` holds plain values the driver adds, such as the env config the policy was trained for.
 
 ``rng`` holds the torch (and CUDA), numpy and python generator states.
+
+Checkpoints from before the policy had a state encoder (no ``state_encoder.*`` weights) still load: they
+were trained on the raw state with qvel, so they get an identity encoder and a config that says so.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import random
 from pathlib import Path
@@ -25,6 +29,8 @@ from common.config import from_dict
 from common.policy import Policy, PolicyConfig, build_policy
 
 CHECKPOINT_FORMAT = 1
+STATE_ENCODER_KEYS = ("state_encoder.mean", "state_encoder.std", "state_encoder.qvel_mask")
+logger = logging.getLogger(__name__)
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
@@ -48,7 +54,24 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     payload = torch.load(Path(path), map_location=map_location, weights_only=True)
     if payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: checkpoint format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    if STATE_ENCODER_KEYS[0] not in payload["model"]:
+        upgrade_raw_state_checkpoint(payload)
+        logger.warning("%s predates the policy's state encoder: loaded with the raw state and qvel it "
+                       "was trained on (policy.state_standardize = false, policy.qvel = keep)", path)
     return payload
+
+
+def upgrade_raw_state_checkpoint(payload: dict[str, Any]) -> None:
+    """Give a checkpoint without state-encoder weights the identity encoding it was trained with."""
+    state_dim = int(payload["state_dim"])
+    payload["policy_config"] = {**payload["policy_config"], "state_standardize": False, "qvel": "keep"}
+    some_weight = next(iter(payload["model"].values()))
+    identity = {
+        "state_encoder.mean": torch.zeros(state_dim),
+        "state_encoder.std": torch.ones(state_dim),
+        "state_encoder.qvel_mask": torch.zeros(state_dim),
+    }
+    payload["model"].update({key: value.to(some_weight.device) for key, value in identity.items()})
 
 
 def policy_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Policy:

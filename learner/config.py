@@ -48,11 +48,21 @@ class DataSection:
     generate_episodes: int = 20
     workers: int = 2
     val_fraction: float = 0.1
+    # The held-out episodes depend on this alone, never on run.seed: runs over training seeds share a split.
+    split_seed: int = 0
     max_resident_transitions: int = 65536
+    # Shards made by the learner store this many times env.n_points per cloud; the loader draws a fresh
+    # env.n_points subset for every batch.
+    stored_points_factor: int = 2
+    xyz_jitter: float = 0.0  # m, std of Gaussian noise on the training clouds
 
     def __post_init__(self):
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.stored_points_factor < 1:
+            raise ValueError(f"stored_points_factor must be at least 1, got {self.stored_points_factor}")
+        if not 0 <= self.xyz_jitter < 0.1:
+            raise ValueError(f"xyz_jitter must be in [0, 0.1) m, got {self.xyz_jitter}")
         if self.generate_episodes < 0 or self.workers < 1:
             raise ValueError("generate_episodes must be >= 0 and workers >= 1")
 
@@ -79,7 +89,7 @@ def _quickstart_env() -> EnvConfig:
 
 
 def _quickstart_policy() -> PolicyConfig:
-    return from_dict(PolicyConfig, {"backbone": "gp2e"})
+    return from_dict(PolicyConfig, {"backbone": "gp2e", "qvel": "drop"})
 
 
 def _quickstart_trainer() -> TrainerConfig:

@@ -6,11 +6,15 @@ import logging
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common.config import ConfigError
 from common.data.loader import LoaderConfig, ShardBatchSource
 from common.data.shards import open_dataset
 from common.envs import EnvConfig
+
+if TYPE_CHECKING:
+    from learner.config import DataSection
 
 logger = logging.getLogger(__name__)
 
@@ -24,7 +28,7 @@ def _run_step(description: str, command: list[str]) -> None:
 
 
 def ensure_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: int, workers: int,
-                  ray_address: str | None) -> Path:
+                  ray_address: str | None, stored_points_factor: int = 1) -> Path:
     """Shards for ``env`` at ``shards``; converted from ``demos`` (generated first if allowed) if absent."""
     shard_dir = Path(shards)
     if (shard_dir / "manifest.json").is_file():
@@ -44,22 +48,32 @@ def ensure_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: in
             *address])
     _run_step(f"converting {demo_path} into shards at {shard_dir}", [
         sys.executable, "-m", "actors.convert", "--demos", str(demo_path), "--out", str(shard_dir),
-        "--workers", str(workers), "--task", env.task, "--n-points", str(env.n_points),
-        "--frame", env.obs_frame, "--control-mode", env.control_mode, *address])
+        "--workers", str(workers), "--task", env.task, "--n-points", str(env.n_points * stored_points_factor),
+        "--goal-points", str(env.goal_points), "--frame", env.obs_frame, "--control-mode", env.control_mode,
+        *address])
     return shard_dir
 
 
-def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, val_fraction: float,
-                         max_resident_transitions: int) -> ShardBatchSource:
-    """The loader, after checking the shards were made for this env's task, mode, frame and points."""
+def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataSection) -> ShardBatchSource:
+    """The loader, after checking the shards were made for this env's task, mode, frame and points.
+
+    Shards may store more points per cloud than env.n_points (the loader resamples), and goal points
+    the env does not ask for (the loader drops them).
+    """
     meta = open_dataset(shard_dir).meta
-    expected = {"task": env.task, "control_mode": env.control_mode, "obs_frame": env.obs_frame,
-                "n_points": env.n_points}
+    expected = {"task": env.task, "control_mode": env.control_mode, "obs_frame": env.obs_frame}
     for key, value in expected.items():
         if getattr(meta, key) != value:
             raise ConfigError(f"env.{key}: {value!r} does not match the shards "
                               f"in {shard_dir} ({key} = {getattr(meta, key)!r}); convert demos for this "
                               "setting or point data.shards elsewhere")
-    config = LoaderConfig(val_fraction=val_fraction, split_seed=seed,
-                          max_resident_transitions=max_resident_transitions)
+    if meta.n_points < env.n_points:
+        raise ConfigError(f"env.n_points: {env.n_points} is more than the shards in {shard_dir} store "
+                          f"({meta.n_points}); convert with --n-points {env.n_points} or more")
+    if env.goal_points and env.goal_points != meta.goal_points:
+        raise ConfigError(f"env.goal_points: {env.goal_points} does not match the shards in {shard_dir} "
+                          f"(goal_points = {meta.goal_points}); convert with --goal-points {env.goal_points}")
+    config = LoaderConfig(val_fraction=data.val_fraction, split_seed=data.split_seed,
+                          max_resident_transitions=data.max_resident_transitions, points=env.n_points,
+                          goal_points=env.goal_points > 0, xyz_jitter=data.xyz_jitter)
     return ShardBatchSource([shard_dir], seed=seed, config=config)

@@ -107,7 +107,7 @@ class Run:
         self._to_numpy = state_dict_to_numpy
         device = _torch_device(config.run.device)
         self.source = open_training_source(config.env, Path(config.data.shards), config.run.seed,
-                                           config.data.val_fraction, config.data.max_resident_transitions)
+                                           config.data)
         latest = self.checkpoints / "latest.pt"
         if resume and latest.is_file():
             self.trainer = Trainer.load(latest, self.source, device)
@@ -120,7 +120,10 @@ class Run:
         if self.controller.stopped:
             outcome = self.controller.reopen_if_budget_raised()
             print(f"[learner] the controller had stopped this run; {outcome}", flush=True)
-        policy_spec = {"policy_config": to_dict(config.policy), "state_dim": self.source.state_dim,
+        # The trainer's policy config, not the run config's: a checkpoint from before the state encoder
+        # loads with the raw-state settings it was trained with.
+        policy_spec = {"policy_config": to_dict(self.trainer.policy_config),
+                       "state_dim": self.source.state_dim,
                        "action_low": [float(x) for x in self.source.action_low],
                        "action_high": [float(x) for x in self.source.action_high]}
         self.evaluator = Evaluator(config.eval, to_dict(config.env), policy_spec,
@@ -438,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     from learner.data import ensure_shards
 
     ensure_shards(config.env, config.data.shards, config.data.demos, config.data.generate_episodes,
-                  config.data.workers, address)
+                  config.data.workers, address, config.data.stored_points_factor)
     from actors.ray_work import connect_ray
 
     connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)

@@ -1,9 +1,18 @@
 """Behaviour cloning of the action mean (ManiSkill2-Learn's BC, as the GP2E paper trains it).
 
 MSE between the policy's mean and the demo action, Adam with a constant learning rate of 3e-4, batch
-256, no gradient clipping. Training runs in rounds of ``updates_per_round`` gradient steps (the paper's
-"500"); after every round the loss on the held-out validation episodes is computed. ``set_stage``
-switches to the paper's second stage (smaller batch, fewer updates per round).
+256, no gradient clipping. Options beyond the baseline: ``gripper_loss_weight`` weighs the gripper's
+action dimension in the training loss (the binary gripper holds most of the action variance, so it
+dominates an unweighted MSE; the weights are normalised to a mean of 1, and the validation loss stays
+the plain MSE so runs remain comparable), a cosine learning-rate decay, and bf16 autocast, on by
+default where the CPU has bf16 matrix units (AMX or AVX-512 BF16) or the GPU supports bf16.
+
+At the start of a fresh run the policy's state encoder is fitted to the training split's state
+statistics (``common.policy.state``).
+
+Training runs in rounds of ``updates_per_round`` gradient steps (the paper's "500"); after every round
+the loss on the held-out validation episodes is computed. ``set_stage`` switches to the paper's second
+stage (smaller batch, fewer updates per round).
 
 Reproducibility: the seed fixes the initial weights and the source fixes every batch as a function of
 the step, so the same seed and data give the same weights on CPU, and a run resumed from a checkpoint
@@ -15,12 +24,13 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import math
 import os
 import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -49,8 +59,15 @@ class TrainerConfig:
     batch_size: int = 256
     updates_per_round: int = 500
     validation_batch_size: int = 256
-    # bfloat16 autocast (no loss scaling needed); meant for GPUs (it also runs on CPU), off by default.
-    amp: bool = False
+    # bfloat16 autocast (no loss scaling needed): "auto" turns it on where the hardware has bf16 matrix
+    # units (see bf16_is_fast), true or false force it.
+    amp: Literal["auto", True, False] = "auto"
+    # Weight of the gripper's action dimension in the training loss (1: plain MSE).
+    gripper_loss_weight: float = 1.0
+    # "cosine": the learning rate decays from lr to lr * lr_min_fraction over lr_decay_steps, then stays.
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_decay_steps: int = 10000
+    lr_min_fraction: float = 0.05
     # torch.compile the training forward; meant for GPUs, off by default.
     compile: bool = False
     # torch.use_deterministic_algorithms (warn-only, so a GPU op without a deterministic kernel still runs).
@@ -59,9 +76,13 @@ class TrainerConfig:
     keep_host_memory: bool = True
 
     def __post_init__(self) -> None:
-        if self.lr <= 0:
+        if not self.lr > 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be positive, got {self.lr}")
-        for name in ("batch_size", "updates_per_round", "validation_batch_size"):
+        if not self.gripper_loss_weight > 0 or not math.isfinite(self.gripper_loss_weight):
+            raise ValueError(f"gripper_loss_weight must be positive, got {self.gripper_loss_weight}")
+        if not 0.0 <= self.lr_min_fraction <= 1.0:
+            raise ValueError(f"lr_min_fraction must be in [0, 1], got {self.lr_min_fraction}")
+        for name in ("batch_size", "updates_per_round", "validation_batch_size", "lr_decay_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
 
@@ -93,6 +114,16 @@ def keep_host_memory() -> bool:
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, -1))
 
 
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bf16 matmuls beat fp32 here: CPUs with AMX or AVX-512 BF16 (measured 5.5x on a 4096^2
+    matmul on AMX), GPUs that support bf16."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -107,6 +138,7 @@ class Trainer:
         source: BatchSource,
         device: str | torch.device = "cpu",
         seed: int = 0,
+        fit_state: bool = True,
     ) -> None:
         self.config = config
         self.policy_config = policy_config
@@ -119,22 +151,52 @@ class Trainer:
             torch.use_deterministic_algorithms(True, warn_only=True)
         if config.keep_host_memory and self.device.type == "cpu" and not keep_host_memory():
             logger.info("keep_host_memory: not a glibc process; allocations stay as they are")
+        if policy_config.qvel != "keep" and not source.qvel_dims:
+            raise ValueError(f"policy.qvel = {policy_config.qvel!r} needs shards that say which state "
+                             "dimensions are qvel (shard schema 2): reconvert the demos, or set "
+                             "policy.qvel=keep")
+        self.amp = bf16_is_fast(self.device) if config.amp == "auto" else bool(config.amp)
         seed_everything(seed)
         self.policy = build_policy(policy_config, source.state_dim, source.action_low, source.action_high)
+        if fit_state:
+            mean, std = source.state_statistics()
+            self.policy.state_encoder.fit(mean, std, source.qvel_dims)
         self.policy.to(self.device)
+        self.loss_weights = self._loss_weights(config.gripper_loss_weight, source)
         self.train_forward = torch.compile(self.policy) if config.compile else self.policy
-        self.optimizer = self._new_optimizer()
         self.step = 0
+        self.optimizer = self._new_optimizer()
         self.stage = 1
         self.batch_size = config.batch_size
         self.updates_per_round = config.updates_per_round
         self.metadata: dict[str, Any] = {}  # plain values saved with checkpoints (e.g. the env config)
 
+    def _loss_weights(self, gripper_weight: float, source: BatchSource) -> torch.Tensor | None:
+        """Per-action-dimension weights with mean 1, or None for the plain MSE."""
+        if gripper_weight == 1.0:
+            return None
+        if not source.gripper_dims:
+            raise ValueError("trainer.gripper_loss_weight needs shards that name the gripper's action "
+                             "dimension (shard schema 2) on a task with a gripper: reconvert the demos, "
+                             "or leave the weight at 1")
+        weights = torch.ones(source.action_dim)
+        weights[list(source.gripper_dims)] = gripper_weight
+        return (weights / weights.mean()).to(self.device)
+
     def _new_optimizer(self) -> torch.optim.Adam:
-        return torch.optim.Adam(self.policy.parameters(), lr=self.config.lr)
+        return torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate(self.step))
+
+    def learning_rate(self, step: int) -> float:
+        """The learning rate of ``step``: a function of the step alone, so resuming needs no state."""
+        config = self.config
+        if config.lr_schedule == "constant":
+            return config.lr
+        progress = min(step / config.lr_decay_steps, 1.0)
+        floor = config.lr * config.lr_min_fraction
+        return floor + (config.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     def _autocast(self) -> contextlib.AbstractContextManager:
-        if not self.config.amp:
+        if not self.amp:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
 
@@ -148,7 +210,13 @@ class Trainer:
         """One gradient step of BC on ``batch``; returns the detached loss (no device sync)."""
         with self._autocast():
             mean = self.train_forward(batch)
-        loss = F.mse_loss(mean.float(), batch["action"])
+        if self.loss_weights is None:
+            loss = F.mse_loss(mean.float(), batch["action"])
+        else:
+            loss = (torch.square(mean.float() - batch["action"]) * self.loss_weights).mean()
+        if self.config.lr_schedule != "constant":
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate(self.step)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -248,6 +316,7 @@ class Trainer:
             source,
             device,
             payload["seed"],
+            fit_state=False,
         )
         trainer._restore_weights(payload, optimizer=True)
         trainer.step = payload["step"]

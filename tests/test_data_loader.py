@@ -1,4 +1,5 @@
-"""ShardBatchSource: exact resume, bounded memory, coverage, episode split, refusal to mix datasets."""
+"""ShardBatchSource: exact resume, bounded memory, coverage, episode split, refusal to mix datasets,
+per-batch point resampling, schema-1 shards."""
 
 from __future__ import annotations
 
@@ -7,8 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.data import shards
 from common.data.loader import LoaderConfig, ShardBatchSource, split_episodes
 from common.data.shards import DatasetMeta, DatasetWriter, ShardError
+from common.data.source import BatchSource
+from common.envs import EnvConfig
+from common.policy import PolicyConfig
+from learner.config import DataSection
+from learner.data import open_training_source
+from learner.trainer import Trainer, TrainerConfig
 
 POINTS, STATE_DIM, ACTION_DIM = 16, 5, 4
 EPISODE_LENGTHS = {episode_id: 8 + (episode_id * 5) % 9 for episode_id in range(20)}
@@ -60,9 +68,8 @@ def make_source(root: Path, seed: int = 0, **config) -> ShardBatchSource:
 
 
 def test_implements_batch_source_contract(dataset_dir: Path) -> None:
-    source_module = pytest.importorskip("common.data.source")
     with make_source(dataset_dir) as source:
-        assert isinstance(source, source_module.BatchSource)
+        assert isinstance(source, BatchSource)
         batch = source.train_batch(BATCH, 0)
         assert set(batch) == {"xyz", "rgb", "state", "action"}
         assert batch["xyz"].shape == (BATCH, POINTS, 3) and batch["state"].shape == (BATCH, STATE_DIM)
@@ -181,10 +188,121 @@ def test_corrupt_shard_surfaces_in_train_batch(dataset_dir: Path, tmp_path: Path
 
 
 def test_trainer_trains_on_shards(dataset_dir: Path) -> None:
-    trainer_module = pytest.importorskip("learner.trainer")
-    policy_module = pytest.importorskip("common.policy")
-    config = trainer_module.TrainerConfig(batch_size=BATCH, updates_per_round=3, validation_batch_size=16)
+    config = TrainerConfig(batch_size=BATCH, updates_per_round=3, validation_batch_size=16)
     with make_source(dataset_dir) as source:
-        trainer = trainer_module.Trainer(config, policy_module.PolicyConfig(backbone="pointnet"), source)
+        trainer = Trainer(config, PolicyConfig(backbone="pointnet"), source)
         stats = trainer.train_round()
     assert stats.step == 3 and np.isfinite(stats.train_loss) and np.isfinite(stats.validation_loss)
+
+
+GOAL_POINTS = 3
+LAYOUTS = {"state_layout": (("qpos", 2), ("qvel", 2), ("goal_pos", 1)),
+           "action_layout": (("arm", 3), ("gripper", 1))}
+
+
+@pytest.fixture(scope="module")
+def goal_dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Clouds of POINTS scene points then GOAL_POINTS goal markers (rgb -1), with state/action layouts."""
+    root = tmp_path_factory.mktemp("goal") / "ds"
+    meta = make_meta(n_points=POINTS, goal_points=GOAL_POINTS, **LAYOUTS)
+    with DatasetWriter(root, meta, transitions_per_shard=30) as writer:
+        for episode_id, n_steps in EPISODE_LENGTHS.items():
+            obs, actions, success = episode_columns(episode_id, n_steps)
+            goal = np.full((n_steps, GOAL_POINTS, 3), 0.25, np.float32) + episode_id / 100
+            obs["xyz"] = np.concatenate([obs["xyz"], goal], axis=1)
+            obs["rgb"] = np.concatenate([obs["rgb"], np.full_like(goal, -1.0)], axis=1)
+            writer.add_episode(episode_id, obs, actions, success)
+    return root
+
+
+def stored_cloud(episode_id: int, step: int) -> np.ndarray:
+    obs, _, _ = episode_columns(episode_id, EPISODE_LENGTHS[episode_id])
+    return obs["xyz"][step]
+
+
+def test_each_batch_draws_a_fresh_subset_of_the_stored_cloud(goal_dataset_dir: Path) -> None:
+    subsets: dict[tuple[int, int], set[frozenset[int]]] = {}
+    with make_source(goal_dataset_dir, points=6) as source:
+        assert source.points_per_obs == 6 + GOAL_POINTS
+        assert (source.qvel_dims, source.gripper_dims) == ((2, 3), (3,))
+        for step in range(30):
+            batch = source.train_batch(BATCH, step, include_ids=True)
+            assert batch["xyz"].shape == (BATCH, 6 + GOAL_POINTS, 3)
+            ids = zip(batch["episode_id"], batch["step_index"], strict=True)
+            for row, (episode_id, index) in enumerate(ids):
+                cloud = stored_cloud(int(episode_id), int(index))
+                distance = np.abs(batch["xyz"][row, :6, None, :] - cloud[None]).max(axis=-1)
+                assert distance.min(axis=1).max() < 1e-3  # every point is one of the stored points
+                chosen = frozenset(distance.argmin(axis=1).tolist())
+                assert len(chosen) == 6  # without replacement
+                subsets.setdefault((int(episode_id), int(index)), set()).add(chosen)
+                assert np.all(batch["rgb"][row, 6:] == -1.0)  # goal markers kept, at the end
+        again = source.train_batch(BATCH, 7)
+    with make_source(goal_dataset_dir, points=6) as fresh:
+        np.testing.assert_array_equal(fresh.train_batch(BATCH, 7)["xyz"], again["xyz"])
+    assert any(len(drawn) > 1 for drawn in subsets.values())
+
+
+def test_validation_takes_the_first_points_and_goal_points_can_be_dropped(goal_dataset_dir: Path) -> None:
+    with make_source(goal_dataset_dir, points=5, goal_points=False) as source:
+        assert source.points_per_obs == 5
+        batch = next(source.validation_batches(4, include_ids=True))
+        for row in range(4):
+            cloud = stored_cloud(int(batch["episode_id"][row]), int(batch["step_index"][row]))
+            assert np.abs(batch["xyz"][row] - cloud[:5]).max() < 1e-3
+        assert np.all(source.train_batch(BATCH, 0)["rgb"] >= 0.0)
+
+
+def test_xyz_jitter_moves_scene_points_only(goal_dataset_dir: Path) -> None:
+    with make_source(goal_dataset_dir, xyz_jitter=0.01) as jittered, make_source(goal_dataset_dir) as plain:
+        noisy, clean = jittered.train_batch(BATCH, 3), plain.train_batch(BATCH, 3)
+    offset = noisy["xyz"][:, :POINTS] - clean["xyz"][:, :POINTS]
+    assert 0.007 < offset.std() < 0.013
+    np.testing.assert_array_equal(noisy["xyz"][:, POINTS:], clean["xyz"][:, POINTS:])
+    np.testing.assert_array_equal(noisy["rgb"], clean["rgb"])
+
+
+def test_more_points_than_stored_is_a_clear_error(goal_dataset_dir: Path) -> None:
+    with pytest.raises(ValueError, match="stores 16 points per cloud"):
+        make_source(goal_dataset_dir, points=POINTS + 1)
+
+
+def test_schema_1_shards_still_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dataset written by the schema-1 code: no goal points, no layouts in its meta."""
+    new_fields = ("goal_points", "state_layout", "action_layout")
+    plain_to_dict = DatasetMeta.to_dict
+    monkeypatch.setattr(shards, "SCHEMA_VERSION", 1)
+    monkeypatch.setattr(DatasetMeta, "to_dict",
+                        lambda self: {k: v for k, v in plain_to_dict(self).items() if k not in new_fields})
+    root = tmp_path / "v1"
+    with DatasetWriter(root, make_meta(), transitions_per_shard=30) as writer:
+        writer.add_episode(0, *episode_columns(0, 12))
+        writer.add_episode(1, *episode_columns(1, 9))
+    monkeypatch.undo()
+    manifest = (root / "manifest.json").read_text()
+    assert '"schema_version": 1' in manifest and "state_layout" not in manifest
+    with make_source(root, max_resident_transitions=1000) as source:
+        assert source.datasets[0].meta.goal_points == 0 and source.qvel_dims == ()
+        batch = source.train_batch(BATCH, 0, include_ids=True)
+        episode_id, step = int(batch["episode_id"][0]), int(batch["step_index"][0])
+        expected = episode_columns(episode_id, EPISODE_LENGTHS[episode_id])[0]["state"][step]
+        np.testing.assert_array_equal(batch["state"][0], expected)
+    with pytest.raises(ValueError, match="qvel"):
+        Trainer(TrainerConfig(batch_size=4, updates_per_round=1), PolicyConfig(qvel="drop"),
+                make_source(root, max_resident_transitions=1000))
+
+
+def test_learner_split_does_not_move_with_the_run_seed(goal_dataset_dir: Path) -> None:
+    env = EnvConfig(task="Fill-v0", obs_frame="base", n_points=8)
+    data = DataSection(val_fraction=0.2)
+    first = open_training_source(env, goal_dataset_dir, 0, data)
+    second = open_training_source(env, goal_dataset_dir, 7, data)
+    other_split = open_training_source(env, goal_dataset_dir, 0, DataSection(val_fraction=0.2, split_seed=1))
+    try:
+        assert first.validation_episodes == second.validation_episodes
+        assert other_split.validation_episodes != first.validation_episodes
+        assert first.points_per_obs == 8  # goal points dropped: the env does not ask for them
+        assert not np.array_equal(first.train_batch(BATCH, 0)["state"], second.train_batch(BATCH, 0)["state"])
+    finally:
+        for source in (first, second, other_split):
+            source.close()

@@ -123,3 +123,32 @@ def test_goal_cloud_is_appended_and_marked():
     assert out["xyz"].shape == (16, 3) and out["rgb"].shape == (16, 3)
     assert (out["rgb"][8:] == GOAL_RGB).all() and (out["rgb"][:8] >= 0).all()
     assert {round(float(x), 3) for x in out["xyz"][8:, 0]} == {0.1, 0.2, 0.3, 0.4}
+
+
+def test_goal_points_mark_the_goal_after_the_scene():
+    goal = np.array([0.3, -0.2, 0.15])
+    obs = raw_obs([[0.1, 0.1, 0.1]] * 4, tcp_pose=(0.1, 0, 0, 1, 0, 0, 0),
+                  extra={"goal_pos": goal.astype(np.float32)})
+    out = ObservationProcessor(n_points=4, frame="ee", goal_points=5)(obs, np.random.default_rng(0))
+    assert out["xyz"].shape == (9, 3)
+    np.testing.assert_array_equal(out["rgb"][4:], GOAL_RGB)
+    assert np.all(out["rgb"][:4] >= 0)
+    np.testing.assert_allclose(out["xyz"][4:].mean(axis=0), goal - [0.1, 0, 0], atol=0.01)
+    assert np.abs(out["xyz"][4:] - (goal - [0.1, 0, 0])).max() <= 0.01 + 1e-6
+    plain = ObservationProcessor(n_points=4, frame="ee")(obs, np.random.default_rng(0))
+    np.testing.assert_array_equal(plain["state"], out["state"])  # the goal stays in the state too
+    no_goal = raw_obs([[0.1, 0.1, 0.1]] * 4)
+    without = ObservationProcessor(n_points=4, goal_points=5)(no_goal, np.random.default_rng(0))
+    assert without["xyz"].shape == (4, 3)
+
+
+def test_state_layout_names_every_piece_of_the_state():
+    obs = raw_obs([[0.1, 0.1, 0.1]] * 4, extra={"goal_pos": np.zeros(3, np.float32),
+                                                "obj_pose": np.arange(7, dtype=np.float32)})
+    processor = ObservationProcessor(n_points=4)
+    layout = processor.state_layout(obs)
+    assert layout == [("qpos", 3), ("qvel", 3), ("base_pos", 3), ("tcp_pos", 3), ("goal_pos", 3),
+                      ("obj_pose", 7)]
+    state = processor(obs, np.random.default_rng(0))["state"]
+    assert sum(size for _, size in layout) == state.shape[0]
+    np.testing.assert_array_equal(state[3:6], obs["agent"]["qvel"])

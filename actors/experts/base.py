@@ -23,7 +23,8 @@ import numpy as np
 from actors.experts.motion import IKError
 
 SOURCE_CONTROL_MODE = "pd_joint_pos"  # the control mode of the official ManiSkill2 demos
-SUCCESS_HOLD_STEPS = 3
+# Steps success must hold before a demo ends: the policy learns from them to stay at the goal, still.
+SUCCESS_HOLD_STEPS = 10
 
 
 class Expert(Protocol):
@@ -118,6 +119,7 @@ def record_episode(
     seed: int,
     max_steps: int | None = None,
     keep_failed: bool = False,
+    success_hold: int = SUCCESS_HOLD_STEPS,
 ) -> RecordedEpisode:
     """Run one episode under ManiSkill2's RecordEpisode and return the files it wrote.
 
@@ -131,7 +133,7 @@ def record_episode(
             _KeepOpen(env), folder, trajectory_name="trajectory", save_video=False, save_on_reset=False
         )
         try:
-            outcome = run_episode(recorder, expert, seed, max_steps=max_steps)
+            outcome = run_episode(recorder, expert, seed, max_steps=max_steps, success_hold=success_hold)
             if outcome.success or keep_failed:
                 recorder.flush_trajectory()
         finally:

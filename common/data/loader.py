@@ -20,6 +20,12 @@ step's batch. Two windows must fit in the budget, so unless everything fits each
 with or without prefetch (prefetch changes speed, never the batches). Time the learner spends blocked
 on loading or assembling is accumulated in ``wait_seconds``.
 
+Points. Shards may store more points per cloud than the policy sees (``points``): every training sample
+then gets a fresh random subset of its stored cloud at every step (and of its goal cloud, if any), drawn
+from ``(seed, step)`` like the rest of the batch, plus optional Gaussian xyz jitter of ``xyz_jitter`` m on
+the scene points. Goal-marker points are kept as they are, or dropped when ``goal_points`` is off.
+Validation takes the first ``points`` of each stored cloud (already a random subset), never jittered.
+
 The train/validation split is by episode: ``round(val_fraction * episodes)`` episodes (at least one
 when val_fraction > 0, never all) with the smallest hash of (split_seed, source, episode id) are held
 out, so the split does not move when the learner's seed changes.
@@ -40,7 +46,7 @@ import numpy as np
 
 from common.data.shards import Dataset, ShardError, check_compatible, open_dataset
 
-_SHARD_ORDER_STREAM, _ROW_ORDER_STREAM = 0, 1
+_SHARD_ORDER_STREAM, _ROW_ORDER_STREAM, _POINT_STREAM = 0, 1, 2
 _BATCH_KEYS = ("xyz", "rgb", "state", "action")
 _ID_KEYS = ("episode_id", "step_index", "dataset_index")
 _CACHED_EPOCHS = 4
@@ -58,8 +64,17 @@ class LoaderConfig:
     # Threads decoding the shards of a window in parallel (zstd, sha256 and numpy copies release the GIL):
     # a trainer consuming B * steps/s transitions needs about that many decoded per second when streaming.
     load_threads: int = 4
+    # Points per cloud handed to the policy; None: as stored. At most the stored count.
+    points: int | None = None
+    # Keep the goal-marker points the shards carry (PickCube-v0 converted with --goal-points).
+    goal_points: bool = True
+    xyz_jitter: float = 0.0  # m, std of Gaussian noise on the training clouds' scene points
 
     def __post_init__(self) -> None:
+        if self.points is not None and self.points < 1:
+            raise ValueError(f"points must be at least 1, got {self.points}")
+        if not 0.0 <= self.xyz_jitter < 0.1:
+            raise ValueError(f"xyz_jitter must be in [0, 0.1) m, got {self.xyz_jitter}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.max_resident_transitions <= 0:
@@ -122,6 +137,68 @@ def split_episodes(
     if val_fraction > 0:
         n_val = min(max(n_val, 1), len(ordered) - 1)
     return set(ordered[n_val:]), set(ordered[:n_val])
+
+
+@dataclass(frozen=True)
+class PointSampler:
+    """Cuts a stored cloud (scene [, goal cloud] [, goal points]) down to what the policy sees."""
+
+    stored: int  # points per stored cloud part
+    points: int  # points per part handed to the policy
+    cloud_parts: int  # 1, or 2 with a goal cloud
+    goal_points: int  # goal-marker points at the end of the stored cloud
+    keep_goal_points: bool
+    xyz_jitter: float
+    seed: int
+
+    @property
+    def is_identity(self) -> bool:
+        return (self.points == self.stored and not self.xyz_jitter
+                and (self.keep_goal_points or not self.goal_points))
+
+    @property
+    def points_per_obs(self) -> int:
+        return self.points * self.cloud_parts + (self.goal_points if self.keep_goal_points else 0)
+
+    def _cut(self, xyz: np.ndarray, rgb: np.ndarray, index: np.ndarray | None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Keep ``index`` (B, points) of each cloud part, or its first ``points`` when None."""
+        xyz_parts, rgb_parts = [], []
+        for part in range(self.cloud_parts):
+            start = part * self.stored
+            if index is None:
+                xyz_parts.append(xyz[:, start:start + self.points])
+                rgb_parts.append(rgb[:, start:start + self.points])
+            else:
+                chosen = (index + start)[..., None]
+                xyz_parts.append(np.take_along_axis(xyz, chosen, axis=1))
+                rgb_parts.append(np.take_along_axis(rgb, chosen, axis=1))
+        if self.goal_points and self.keep_goal_points:
+            xyz_parts.append(xyz[:, -self.goal_points:])
+            rgb_parts.append(rgb[:, -self.goal_points:])
+        return np.concatenate(xyz_parts, axis=1), np.concatenate(rgb_parts, axis=1)
+
+    def train(self, batch: dict[str, np.ndarray], step: int) -> None:
+        """Resample and jitter the batch's clouds in place of its xyz and rgb (a function of seed, step)."""
+        if self.is_identity:
+            return
+        rng = np.random.default_rng([self.seed, _POINT_STREAM, step])
+        size = batch["xyz"].shape[0]
+        index = None
+        if self.points < self.stored:
+            index = np.argpartition(rng.random((size, self.stored)), self.points - 1, axis=1)[:, :self.points]
+        xyz, rgb = self._cut(batch["xyz"], batch["rgb"], index)
+        if self.xyz_jitter:
+            xyz = np.ascontiguousarray(xyz)
+            noise = rng.normal(0.0, self.xyz_jitter, (size, self.points, 3))
+            xyz[:, :self.points] += noise.astype(np.float32)
+        batch["xyz"], batch["rgb"] = np.ascontiguousarray(xyz), np.ascontiguousarray(rgb)
+
+    def validation(self, batch: dict[str, np.ndarray]) -> None:
+        if self.points == self.stored and (self.keep_goal_points or not self.goal_points):
+            return
+        xyz, rgb = self._cut(batch["xyz"], batch["rgb"], None)
+        batch["xyz"], batch["rgb"] = np.ascontiguousarray(xyz), np.ascontiguousarray(rgb)
 
 
 class _Schedule:
@@ -196,7 +273,18 @@ class ShardBatchSource:
         self.action_dim = meta.action_dim
         self.action_low = np.asarray(meta.action_low, dtype=np.float32)
         self.action_high = np.asarray(meta.action_high, dtype=np.float32)
-        self.points_per_obs = meta.points_per_obs
+        points = meta.n_points if self.config.points is None else self.config.points
+        if points > meta.n_points:
+            raise ValueError(f"{path_list[0]} stores {meta.n_points} points per cloud, fewer than the "
+                             f"{points} asked for; convert with --n-points {points} or more")
+        self.point_sampler = PointSampler(
+            stored=meta.n_points, points=points, cloud_parts=2 if meta.goal_cloud else 1,
+            goal_points=meta.goal_points, keep_goal_points=self.config.goal_points,
+            xyz_jitter=self.config.xyz_jitter, seed=seed)
+        self.points_per_obs = self.point_sampler.points_per_obs
+        self.qvel_dims = meta.dims_of("state", "qvel")
+        self.gripper_dims = meta.dims_of("action", "gripper")
+        self.has_layouts = bool(meta.state_layout and meta.action_layout)
 
         keys = [(d.meta.source, e) for d in self.datasets for e in d.episode_lengths]
         train, validation = split_episodes(keys, self.config.val_fraction, self.config.split_seed)
@@ -277,7 +365,7 @@ class ShardBatchSource:
         if self._batch_future is not None and self._batch_key == (batch_size, step):
             batch = self._batch_future.result()
         else:
-            batch = _assemble(window, batch_size, step, include_ids=True)
+            batch = _assemble(window, batch_size, step, self.point_sampler)
         self.wait_seconds += time.perf_counter() - started
         self._batch_key, self._batch_future = None, None
         self._prefetch_after(batch_size, step)
@@ -315,13 +403,38 @@ class ShardBatchSource:
                 carried += block.n_transitions
                 while carried >= batch_size:
                     joined = {k: np.concatenate([c[k] for c in carry]) for k in carry[0]}
-                    yield _as_batch(joined, batch_size, include_ids)
+                    yield self._validation_batch(joined, batch_size, include_ids)
                     rest = {k: v[batch_size:] for k, v in joined.items()}
                     carried -= batch_size
                     carry = [rest] if carried else []
         if carried:
             joined = {k: np.concatenate([c[k] for c in carry]) for k in carry[0]}
-            yield _as_batch(joined, carried, include_ids)
+            yield self._validation_batch(joined, carried, include_ids)
+
+    def _validation_batch(self, joined: dict[str, np.ndarray], size: int, include_ids: bool
+                          ) -> dict[str, np.ndarray]:
+        batch = _as_batch(joined, size, include_ids)
+        self.point_sampler.validation(batch)
+        return batch
+
+    def state_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension mean and std of the state over every training transition (float64 sums)."""
+        total = np.zeros(self.state_dim)
+        squares = np.zeros(self.state_dim)
+        count = 0
+        for ref in self._shards:
+            if ref.n_train == 0:
+                continue
+            dataset = self.datasets[ref.dataset_index]
+            for block in dataset.read_shard(dataset.shards[ref.shard_index]):
+                if (dataset.meta.source, block.episode_id) in self._validation_keys:
+                    continue
+                state = block.state.astype(np.float64)
+                total += state.sum(axis=0)
+                squares += np.square(state).sum(axis=0)
+                count += len(state)
+        mean = total / count
+        return mean, np.sqrt(np.maximum(squares / count - np.square(mean), 0.0))
 
     def close(self) -> None:
         """Stop the prefetch threads (waits for a load in progress)."""
@@ -378,7 +491,8 @@ class ShardBatchSource:
         else:
             return
         self._batch_key = (batch_size, step + 1)
-        self._batch_future = self._batch_pool.submit(_assemble_when_ready, source, batch_size, step + 1)
+        self._batch_future = self._batch_pool.submit(_assemble_when_ready, source, batch_size, step + 1,
+                                                     self.point_sampler)
 
     def _reserve(self, shard_ids: Sequence[int]) -> None:
         self._reserved += sum(self._shards[i].n_train for i in shard_ids)
@@ -413,8 +527,9 @@ class ShardBatchSource:
         return _ResidentShard(arrays, episode_id, step_index, ref.dataset_index)
 
 
-def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bool) -> dict[str, np.ndarray]:
-    """Gather the rows of ``step`` from the window's shards into float32 arrays."""
+def _assemble(window: _ActiveWindow, batch_size: int, step: int, sampler: PointSampler
+              ) -> dict[str, np.ndarray]:
+    """Gather the rows of ``step`` from the window's shards into float32 arrays, with their ids."""
     n_rows = int(window.offsets[-1])
     index_in_window = step - window.first_step
     positions = (index_in_window * batch_size + np.arange(batch_size, dtype=np.int64)) % n_rows
@@ -436,16 +551,16 @@ def _assemble(window: _ActiveWindow, batch_size: int, step: int, include_ids: bo
         episode_id[selected] = shard.episode_id[picked]
         step_index[selected] = shard.step_index[picked]
         dataset_index[selected] = shard.dataset_index
-    if include_ids:
-        batch.update(episode_id=episode_id, step_index=step_index, dataset_index=dataset_index)
+    sampler.train(batch, step)
+    batch.update(episode_id=episode_id, step_index=step_index, dataset_index=dataset_index)
     return batch
 
 
 def _assemble_when_ready(
-    source: _ActiveWindow | Future[_ActiveWindow], batch_size: int, step: int
+    source: _ActiveWindow | Future[_ActiveWindow], batch_size: int, step: int, sampler: PointSampler
 ) -> dict[str, np.ndarray]:
     window = source.result() if isinstance(source, Future) else source
-    return _assemble(window, batch_size, step, include_ids=True)
+    return _assemble(window, batch_size, step, sampler)
 
 
 def _as_batch(joined: dict[str, np.ndarray], size: int, include_ids: bool) -> dict[str, np.ndarray]:

@@ -11,7 +11,12 @@ A dataset is a folder of shard files plus ``manifest.json``. A shard file is a m
 3. trailer: ``kind="end"`` with the counts, so a file cut at a block boundary is still caught.
 
 Columns: ``xyz`` (P, 3), ``rgb`` (P, 3), ``state`` (S,), ``action`` (A,), ``step`` (), ``done`` (),
-``success`` (); P is n_points, or 2 * n_points with goal clouds. xyz (snapped to a 2^-11 m grid) and rgb
+``success`` (); P is n_points, or 2 * n_points with goal clouds, plus ``goal_points`` goal-marker points
+at the end. ``n_points`` is what is stored; the loader may resample fewer per batch.
+
+Schema version 2 adds to the meta ``goal_points`` and the layouts of the state and the action (which
+dimensions are qvel, which is the gripper); version 1 shards still read, with no goal points and empty
+layouts. xyz (snapped to a 2^-11 m grid) and rgb
 are stored as float16 when the round-off measured on the shard is below 1 mm and 1/255; otherwise as
 float32. Either way the header records the dtype.
 
@@ -35,7 +40,8 @@ import zstandard
 
 from common.atomic import TEMP_SUFFIX, write_atomically
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMA_VERSIONS = (1, 2)
 SHARD_FORMAT = "gp2e-shard"
 DATASET_FORMAT = "gp2e-dataset"
 MANIFEST_NAME = "manifest.json"
@@ -55,6 +61,7 @@ _COMPATIBILITY_FIELDS = (
     "obs_frame",
     "n_points",
     "goal_cloud",
+    "goal_points",
     "state_dim",
     "action_dim",
     "action_low",
@@ -85,10 +92,21 @@ class DatasetMeta:
     action_high: tuple[float, ...]
     goal_cloud: bool = False
     source: str = ""  # the demo file the episodes came from; (source, episode_id) names an episode
+    goal_points: int = 0
+    # (name, size) pieces of the state and of the action, in order; empty in version 1 shards.
+    state_layout: tuple[tuple[str, int], ...] = ()
+    action_layout: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "action_low", tuple(float(v) for v in self.action_low))
         object.__setattr__(self, "action_high", tuple(float(v) for v in self.action_high))
+        for name, total in (("state_layout", self.state_dim), ("action_layout", self.action_dim)):
+            layout = tuple((str(piece), int(size)) for piece, size in getattr(self, name))
+            object.__setattr__(self, name, layout)
+            if layout and sum(size for _, size in layout) != total:
+                raise ValueError(f"{name} {layout} does not add up to {total} dimensions")
+        if not isinstance(self.goal_points, int) or self.goal_points < 0:
+            raise ValueError(f"goal_points must be a non-negative integer, got {self.goal_points!r}")
         for name in ("n_points", "state_dim", "action_dim"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -103,17 +121,31 @@ class DatasetMeta:
 
     @property
     def points_per_obs(self) -> int:
-        return self.n_points * (2 if self.goal_cloud else 1)
+        return self.n_points * (2 if self.goal_cloud else 1) + self.goal_points
+
+    def dims_of(self, layout: str, piece: str) -> tuple[int, ...]:
+        """The dimensions of ``piece`` (e.g. "qvel") in the state or action layout; () if absent."""
+        start = 0
+        for name, size in getattr(self, f"{layout}_layout"):
+            if name == piece:
+                return tuple(range(start, start + size))
+            start += size
+        return ()
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
         data["action_low"] = list(self.action_low)
         data["action_high"] = list(self.action_high)
+        for name in ("state_layout", "action_layout"):
+            data[name] = [[piece, size] for piece, size in getattr(self, name)]
         return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DatasetMeta:
-        return cls(**{name: data[name] for name in cls.__dataclass_fields__})
+        """Fields added in schema version 2 take their defaults when a version 1 meta lacks them."""
+        optional = {"goal_points", "state_layout", "action_layout"}
+        return cls(**{name: data[name] for name in cls.__dataclass_fields__
+                      if name in data or name not in optional})
 
 
 @dataclass(frozen=True)
@@ -300,10 +332,10 @@ def _decode_into(data: bytes, path: Path, blocks: list[EpisodeBlock]) -> dict[st
             or header.get("format") != SHARD_FORMAT
         ):
             raise ShardError(f"{path}: not a {SHARD_FORMAT} file (no shard header)", path)
-        if header.get("schema_version") != SCHEMA_VERSION:
+        if header.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
             raise ShardError(
                 f"{path}: shard schema version {header.get('schema_version')} is not supported "
-                f"(this code reads version {SCHEMA_VERSION}); reconvert the demos",
+                f"(this code reads versions {READABLE_SCHEMA_VERSIONS}); reconvert the demos",
                 path,
             )
         columns = {
@@ -593,10 +625,10 @@ def _read_manifest(path: Path) -> dict[str, Any]:
         raise ShardError(f"{path}: unreadable manifest ({exc}); reconvert the dataset", path) from None
     if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
         raise ShardError(f"{path}: not a {DATASET_FORMAT} manifest", path)
-    if manifest.get("schema_version") != SCHEMA_VERSION:
+    if manifest.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
         raise ShardError(
             f"{path}: dataset schema version {manifest.get('schema_version')} is not supported "
-            f"(this code reads version {SCHEMA_VERSION}); reconvert the demos",
+            f"(this code reads versions {READABLE_SCHEMA_VERSIONS}); reconvert the demos",
             path,
         )
     return manifest

@@ -25,6 +25,12 @@ class BatchSource(Protocol):
     action_dim: int
     action_low: np.ndarray
     action_high: np.ndarray
+    qvel_dims: tuple[int, ...]  # state dimensions holding qvel; () where unknown
+    gripper_dims: tuple[int, ...]  # action dimensions of the gripper; () where there is none or unknown
+
+    def state_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension mean and std of the state over the training split."""
+        ...
 
     def train_batch(self, batch_size: int, step: int) -> dict[str, np.ndarray]:
         """The training batch of ``step``; the same (source seed, step, batch_size) gives the same batch."""
@@ -52,6 +58,8 @@ class InMemoryBatchSource:
         val_fraction: float = 0.1,
         action_low: Sequence[float] | np.ndarray | None = None,
         action_high: Sequence[float] | np.ndarray | None = None,
+        qvel_dims: Sequence[int] = (),
+        gripper_dims: Sequence[int] = (),
     ) -> None:
         missing = [key for key in BATCH_KEYS if key not in arrays]
         if missing:
@@ -69,6 +77,8 @@ class InMemoryBatchSource:
         unit = np.ones(self.action_dim, dtype=np.float32)
         self.action_low = -unit if action_low is None else np.asarray(action_low, dtype=np.float32)
         self.action_high = unit if action_high is None else np.asarray(action_high, dtype=np.float32)
+        self.qvel_dims = tuple(qvel_dims)
+        self.gripper_dims = tuple(gripper_dims)
 
         episodes = np.unique(episode_ids)
         n_val = round(val_fraction * len(episodes))
@@ -81,6 +91,10 @@ class InMemoryBatchSource:
         self.validation_indices = np.flatnonzero(is_validation)
         if len(self.train_indices) == 0:
             raise ValueError("no training samples")
+
+    def state_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        state = np.asarray(self.arrays["state"][self.train_indices], dtype=np.float64)
+        return state.mean(axis=0), state.std(axis=0)
 
     def _gather(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         return {key: np.asarray(self.arrays[key][indices], dtype=np.float32) for key in BATCH_KEYS}

@@ -36,6 +36,8 @@ class EnvConfig:
     n_points: int = 1200
     obs_frame: ObsFrame = "ee"
     include_goal_image: bool = False
+    # Points marking the goal position, appended to the cloud (rigid goal tasks such as PickCube-v0).
+    goal_points: int = 0
     level_dir: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
@@ -43,6 +45,9 @@ class EnvConfig:
         check_task(self.task)
         if self.sim_device not in ("cuda", "cpu", "auto"):
             raise EnvError(f"sim_device must be 'cuda', 'cpu' or 'auto', got {self.sim_device!r}")
+        if self.n_points < 1 or self.goal_points < 0:
+            raise EnvError(f"n_points must be >= 1 and goal_points >= 0, got {self.n_points}, "
+                           f"{self.goal_points}")
 
 
 def check_task(task: str) -> None:
@@ -99,7 +104,8 @@ class ProcessedEnv(gym.Wrapper):
     def __init__(self, env: gym.Env, config: EnvConfig):
         super().__init__(env)
         self.config = config
-        self.processor = ObservationProcessor(config.n_points, config.obs_frame, config.include_goal_image)
+        self.processor = ObservationProcessor(config.n_points, config.obs_frame, config.include_goal_image,
+                                              config.goal_points)
         self._rng = np.random.default_rng(0)
         self.last_raw_obs: dict | None = None
 
@@ -125,6 +131,18 @@ class ProcessedEnv(gym.Wrapper):
             if isinstance(wrapper, gym.ObservationWrapper):
                 raw = wrapper.observation(raw)
         return self._process(raw)
+
+    def state_layout(self) -> list[tuple[str, int]]:
+        """(name, size) of each piece of the processed state, read off the last raw observation."""
+        if self.last_raw_obs is None:
+            raise RuntimeError("state_layout needs an observation: reset the env first")
+        return self.processor.state_layout(self.last_raw_obs)
+
+    def action_layout(self) -> list[tuple[str, int]]:
+        """(name, size) of each controller's slice of the action, e.g. ("arm", 7), ("gripper", 1)."""
+        controller = self.env.unwrapped.agent.controller
+        parts = getattr(controller, "controllers", {"arm": controller})
+        return [(name, int(np.prod(part.action_space.shape))) for name, part in parts.items()]
 
     def _process(self, raw: dict) -> dict[str, np.ndarray]:
         self.last_raw_obs = raw

@@ -10,7 +10,10 @@ points, plus agent and task extras) becomes three float32 arrays:
 
 One addition to ManiSkill2-Learn: a ``goal_pos`` extra (the rigid canary PickCube-v0 has one and no
 other way to show the goal, which is hidden from the cameras) enters the state as a position in the
-observation frame instead of being dropped.
+observation frame instead of being dropped. With ``goal_points > 0`` it is also shown as that many points
+drawn uniformly in a cube of GOAL_POINT_HALF_WIDTH around the goal, appended after everything else
+with rgb = -1 like Pinch's goal cloud (ManiSkill2-Learn does this for goal-conditioned rigid tasks), so
+an attention over points can relate the object to the goal.
 
 Steps, in order: keep w > 0.5, drop the ground (world z <= 1e-4), downsample to N (random subset
 without replacement, or tiled indices when fewer points are left), transform, rgb / 255. Randomness
@@ -27,6 +30,7 @@ import numpy as np
 ObsFrame = Literal["ee", "base", "world"]
 GROUND_Z = 1e-4
 GOAL_RGB = -1.0
+GOAL_POINT_HALF_WIDTH = 0.01  # m
 
 # Extras that never go into the state vector: poses handled by the frame, goal encodings that are
 # either leaked privileged information or given to the policy as a goal cloud / goal image instead.
@@ -90,10 +94,13 @@ class ObservationProcessor:
     n_points: int = 1200
     frame: ObsFrame = "ee"
     include_goal_image: bool = False
+    goal_points: int = 0
 
     def __post_init__(self):
         if self.n_points < 1:
             raise ValueError(f"n_points must be at least 1, got {self.n_points}")
+        if self.goal_points < 0:
+            raise ValueError(f"goal_points must not be negative, got {self.goal_points}")
         if self.frame not in ("ee", "base", "world"):
             raise ValueError(f"frame must be 'ee', 'base' or 'world', got {self.frame!r}")
 
@@ -116,21 +123,40 @@ class ObservationProcessor:
                                         self.n_points, rng, remove_ground=False)
             xyz = np.concatenate([xyz, transform_points(goal_xyz, rotation, translation)])
             rgb = np.concatenate([rgb, np.full((self.n_points, 3), GOAL_RGB, dtype=np.float32)])
+        if self.goal_points and "goal_pos" in extra:
+            offsets = rng.uniform(-GOAL_POINT_HALF_WIDTH, GOAL_POINT_HALF_WIDTH, (self.goal_points, 3))
+            goal_xyz = np.asarray(extra["goal_pos"], dtype=np.float64) + offsets
+            xyz = np.concatenate([xyz, transform_points(goal_xyz, rotation, translation)])
+            rgb = np.concatenate([rgb, np.full((self.goal_points, 3), GOAL_RGB, dtype=np.float32)])
         return {"xyz": xyz, "rgb": rgb.astype(np.float32), "state": self.state_vector(obs, rotation,
                                                                                     translation)}
 
-    def state_vector(self, obs: dict, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    def state_parts(self, obs: dict, rotation: np.ndarray, translation: np.ndarray
+                    ) -> list[tuple[str, np.ndarray]]:
+        """The state vector's pieces, named, in order (``state_layout`` reports their sizes)."""
         agent, extra = obs["agent"], obs.get("extra", {})
-        parts = [np.ravel(agent["qpos"]), np.ravel(agent["qvel"])]
-        parts.append(rotation @ np.asarray(agent["base_pose"][:3], dtype=np.float64) + translation)
+        parts = [("qpos", np.ravel(agent["qpos"])), ("qvel", np.ravel(agent["qvel"]))]
+        parts.append(("base_pos", rotation @ np.asarray(agent["base_pose"][:3], dtype=np.float64)
+                      + translation))
         if "tcp_pose" in extra:
-            parts.append(rotation @ np.asarray(extra["tcp_pose"][:3], dtype=np.float64) + translation)
+            parts.append(("tcp_pos", rotation @ np.asarray(extra["tcp_pose"][:3], dtype=np.float64)
+                          + translation))
         if "goal_pos" in extra:
-            parts.append(rotation @ np.asarray(extra["goal_pos"], dtype=np.float64) + translation)
+            parts.append(("goal_pos", rotation @ np.asarray(extra["goal_pos"], dtype=np.float64)
+                          + translation))
         for key in extra:
             if key in EXCLUDED_EXTRAS or key.startswith(EXCLUDED_EXTRA_PREFIXES):
                 continue
-            parts.append(np.ravel(extra[key]))
+            parts.append((key, np.ravel(extra[key])))
         if self.include_goal_image and "goal" in extra:
-            parts.append(np.ravel(extra["goal"]).astype(np.float64) / 255.0)
-        return np.concatenate([np.asarray(p, dtype=np.float64) for p in parts]).astype(np.float32)
+            parts.append(("goal_image", np.ravel(extra["goal"]).astype(np.float64) / 255.0))
+        return parts
+
+    def state_vector(self, obs: dict, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+        parts = self.state_parts(obs, rotation, translation)
+        return np.concatenate([np.asarray(p, dtype=np.float64) for _, p in parts]).astype(np.float32)
+
+    def state_layout(self, obs: dict) -> list[tuple[str, int]]:
+        """(name, size) of each piece of the state vector, e.g. to find the qvel dimensions."""
+        rotation, translation = self.frame_transform(obs)
+        return [(name, int(np.size(part))) for name, part in self.state_parts(obs, rotation, translation)]

@@ -1,8 +1,9 @@
 """Point-cloud BC policies: a backbone (PointNet or GP2E), late state concatenation, the tanh mean head.
 
 A batch is a dict of tensors: "xyz" (B, N, 3) and "rgb" (B, N, 3) float32, rgb already in [0, 1] (goal
-points carry -1), and "state" (B, S). The policy returns the action mean (B, A), which is also the action
-at evaluation: the head is deterministic.
+points carry -1), and "state" (B, S), raw as the env gives it: the policy's StateEncoder standardises it.
+The policy returns the action mean (B, A), which is also the action at evaluation: the head is
+deterministic.
 """
 
 from __future__ import annotations
@@ -17,19 +18,23 @@ from common.policy.config import GP2EConfig, PolicyConfig
 from common.policy.gp2e import GP2E
 from common.policy.head import TanhMeanHead
 from common.policy.pointnet import PointNet
+from common.policy.state import StateEncoder
 
-__all__ = ["GP2E", "GP2EConfig", "Policy", "PointNet", "PolicyConfig", "TanhMeanHead", "build_policy"]
+__all__ = ["GP2E", "GP2EConfig", "Policy", "PointNet", "PolicyConfig", "StateEncoder", "TanhMeanHead",
+           "build_policy"]
 
 
 class Policy(nn.Module):
-    def __init__(self, backbone: PointNet | GP2E, head: TanhMeanHead) -> None:
+    def __init__(self, backbone: PointNet | GP2E, state_encoder: StateEncoder, head: TanhMeanHead) -> None:
         super().__init__()
         self.backbone = backbone
+        self.state_encoder = state_encoder
         self.head = head
 
     def forward(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         feature = self.backbone(batch["xyz"], batch["rgb"])
-        return self.head(torch.cat([feature, batch["state"].to(feature.dtype)], dim=-1))
+        state = self.state_encoder(batch["state"].float())
+        return self.head(torch.cat([feature, state.to(feature.dtype)], dim=-1))
 
     @torch.no_grad()
     def act(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -48,6 +53,8 @@ def build_policy(
     action_low: Sequence[float] | np.ndarray,
     action_high: Sequence[float] | np.ndarray,
 ) -> Policy:
+    """A policy with an identity state encoding; ``policy.state_encoder.fit`` sets its statistics."""
     backbone: PointNet | GP2E = PointNet() if config.backbone == "pointnet" else GP2E(config.gp2e)
+    encoder = StateEncoder(state_dim, config.state_standardize, config.qvel, config.qvel_dropout)
     head = TanhMeanHead(backbone.feature_dim + state_dim, action_low, action_high, config.head_hidden)
-    return Policy(backbone, head)
+    return Policy(backbone, encoder, head)

@@ -46,7 +46,16 @@ class PolicyConfig:
     backbone: Literal["pointnet", "gp2e"] = "pointnet"
     head_hidden: list[int] = field(default_factory=lambda: [256, 256])
     gp2e: GP2EConfig = field(default_factory=GP2EConfig)
+    # Standardise the state with the training split's per-dimension mean and std (common.policy.state).
+    state_standardize: bool = True
+    # What the policy sees of qvel: "keep" (the baseline's input), "drop", or "dropout" (hidden per
+    # training sample with probability qvel_dropout). "drop" and "dropout" need schema-2 shards, which
+    # name the qvel dimensions; the run config's default is set in learner.config.
+    qvel: Literal["keep", "drop", "dropout"] = "keep"
+    qvel_dropout: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.head_hidden or min(self.head_hidden) < 1:
             raise ValueError(f"head_hidden must list positive widths, got {self.head_hidden}")
+        if not 0.0 <= self.qvel_dropout <= 1.0:
+            raise ValueError(f"qvel_dropout must be in [0, 1], got {self.qvel_dropout}")

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The issue-11 canary measurements of docs/results.md: demos (success held 10 steps), shards stored at 512
+# points with 50 goal points, then the methods, each best checkpoint evaluated on 100 unseen episodes.
+# Usage: bash docs/results/run_canary_learn.sh [METHODS] [TRAINING_SEEDS...]   (default: "I IV" 0)
+# Reruns skip what is finished and resume an interrupted training run.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+PY=.venv/bin/python
+METHODS=(${1:-I IV})
+shift || true
+SEEDS=("${@:-0}")
+
+[ -f data/canary_v2/demos/trajectory.h5 ] || $PY -m actors.generate --task PickCube-v0 --episodes 200 \
+  --workers 2 --out data/canary_v2/demos --seed 1000 --sim-device cpu
+[ -f data/canary_v2/shards/manifest.json ] || $PY -m actors.convert --demos data/canary_v2/demos/trajectory.h5 \
+  --out data/canary_v2/shards --workers 2 --task PickCube-v0 --n-points 512 --goal-points 50 --frame ee \
+  --sim-device cpu
+
+for seed in "${SEEDS[@]}"; do
+  for method in "${METHODS[@]}"; do
+    run=runs/results/canary_learn-method_${method}-seed${seed}
+    if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
+      $PY -m learner.main --resume "$run"
+    elif [ ! -f "$run/summary.json" ]; then
+      budget=()
+      case "$method" in I|III) budget=(--set controller.stage_one_max_steps=8000) ;; esac
+      $PY -m learner.main --run-dir "$run" \
+        --config configs/results/canary_learn.toml --config "configs/methods/method_${method}.toml" \
+        --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false \
+        --set run.torch_threads="${TORCH_THREADS:-0}" "${budget[@]}"
+    fi
+    [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes 100 \
+      --seeds 1 --workers 2 --max-episode-steps 200 --label "Method ${method}" \
+      --json "$run/eval_best.json" | tee "$run/eval_best.txt"
+  done
+done

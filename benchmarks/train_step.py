@@ -1,9 +1,11 @@
 """Throughput of one BC training step (forward, MSE, backward, Adam) for PointNet and GP2E.
 
-For each backbone: samples/s at N points (batch 256 unless it does not fit; the batch used is printed),
-the analytic FLOPs of the step, and the achieved FLOP/s as a fraction of a large fp32 matmul timed in
-the same run. Targets (from the issue): GP2E >= 0.3 of the matmul peak on CPU, and a GP2E step at most
-3x a PointNet step. This is a benchmark: it prints PASS or MISS, it does not fail.
+For each backbone and precision (fp32, and bf16 autocast where the hardware has bf16 matrix units):
+samples/s at N points (batch 256 unless it does not fit; the batch used is printed), the analytic FLOPs
+of the step, and the achieved FLOP/s as a fraction of large fp32 and bf16 matmuls timed in the same run.
+Targets (from the issues): GP2E >= 0.3 of the matmul peak of the precision it trains in, GP2E's bf16
+step >= 2.5x faster than its fp32 step, and a GP2E step at most 3x a PointNet step (in the precision
+training uses). This is a benchmark: it prints PASS or MISS, it does not fail.
 
 FLOP counting: a multiply-add is 2 FLOPs. Forward = pointwise layers + LayerNorm (8 per element) + ReLU
 (1) + max pooling (1) + Q/K/V projections + the Fourier bias columns (or the pairwise bias MLP) + QK^T
@@ -20,8 +22,9 @@ Memory: on CPU each backbone runs in its own process and reports that process's 
 (getrusage ru_maxrss) and its rise during the timed steps (activations, gradients, optimizer state);
 on CUDA it reports torch.cuda.max_memory_allocated.
 
-    python benchmarks/train_step.py            # N = 1200, batch 256
-    python benchmarks/train_step.py --quick    # small smoke run
+    python -m benchmarks.train_step                                  # N = 1200, batch 256
+    python -m benchmarks.train_step --points 256 --batch 64 --threads 2  # the canary's settings
+    python -m benchmarks.train_step --quick                          # small smoke run
 """
 
 from __future__ import annotations
@@ -44,11 +47,12 @@ from common.data.source import InMemoryBatchSource
 from common.policy import GP2EConfig, PolicyConfig
 from common.policy.gp2e import FUSED_CHANNELS, P2_CHANNELS, P3_CHANNELS, P4_CHANNELS
 from common.policy.pointnet import POINT_CHANNELS
-from learner.trainer import Trainer, TrainerConfig
+from learner.trainer import Trainer, TrainerConfig, bf16_is_fast
 
 STATE_DIM, ACTION_DIM = 25, 8
 LAYER_NORM_FLOPS, SOFTMAX_FLOPS, ADAM_FLOPS = 8, 5, 12
-GP2E_TARGET_OF_PEAK, STEP_RATIO_TARGET = 0.3, 3.0
+GP2E_TARGET_OF_PEAK, STEP_RATIO_TARGET, BF16_SPEEDUP_TARGET = 0.3, 3.0, 2.5
+PRECISIONS = ("fp32", "bf16")
 
 
 def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim: int) -> dict[str, float]:
@@ -88,10 +92,10 @@ def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim:
     return flops
 
 
-def matmul_peak(size: int, repeats: int, device: torch.device) -> float:
-    """Best fp32 FLOP/s of a size x size x size matmul."""
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
+def matmul_peak(size: int, repeats: int, device: torch.device, dtype: torch.dtype) -> float:
+    """Best FLOP/s of a size x size x size matmul in ``dtype``."""
+    a = torch.randn(size, size, device=device, dtype=dtype)
+    b = torch.randn(size, size, device=device, dtype=dtype)
     best = math.inf
     for _ in range(repeats + 1):
         synchronize(device)
@@ -128,13 +132,14 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     source = InMemoryBatchSource(arrays, np.arange(batch_size), val_fraction=0.0)
     config = TrainerConfig(
         batch_size=batch_size,
-        amp=spec["amp"],
+        amp=spec["precision"] == "bf16",
         compile=spec["compile"],
         keep_host_memory=spec["keep_host_memory"],
     )
     trainer = Trainer(config, policy_config, source, device)
     batch = trainer.to_device(source.train_batch(batch_size, 0))
-    peak = matmul_peak(spec["matmul_size"], 2, device)
+    peaks = {name: matmul_peak(spec["matmul_size"], 2, device, dtype)
+             for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     rss_before = max_rss_bytes()
@@ -156,7 +161,7 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
         "step_seconds": min(wall),
         "median_step_seconds": statistics.median(wall),
         "cpu_seconds": min(cpu),
-        "matmul_peak": peak,
+        "matmul_peaks": peaks,
         "parameters": parameters,
         **memory,
     }
@@ -195,7 +200,9 @@ def main() -> None:
         help="alternating runs per backbone (the fastest counts; noisy neighbours)",
     )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--amp", action="store_true", help="bfloat16 autocast (GPU)")
+    parser.add_argument("--precision", choices=["auto", "fp32", "bf16", "both"], default="auto",
+                        help="training precision(s) to time; auto: both where bf16 is fast here, else fp32")
+    parser.add_argument("--amp", action="store_true", help="bf16 autocast only (--precision bf16)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the forward (GPU)")
     parser.add_argument(
         "--gp2e", default="{}", help="GP2EConfig overrides as JSON, e.g. '{\"value_dim\": 128}'"
@@ -209,6 +216,11 @@ def main() -> None:
         print(json.dumps(run_worker(json.loads(args.worker))))
         return
 
+    device = torch.device(args.device)
+    precision = "bf16" if args.amp else args.precision
+    if precision == "auto":
+        precision = "both" if bf16_is_fast(device) else "fp32"
+    precisions = PRECISIONS if precision == "both" else (precision,)
     base = {
         "device": args.device,
         "batch": 32 if args.quick else args.batch,
@@ -216,7 +228,6 @@ def main() -> None:
         "warmup": 1,
         "repeats": 2 if args.quick else args.repeats,
         "matmul_size": 1024 if args.quick else 4096,
-        "amp": args.amp,
         "compile": args.compile,
         "keep_host_memory": not args.no_keep_host_memory,
         "threads": args.threads,
@@ -224,50 +235,65 @@ def main() -> None:
     }
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     rounds = 1 if args.quick else args.rounds
-    runs = [measure({**base, "backbone": name}) for _ in range(rounds) for name in ("pointnet", "gp2e")]
-    peak = max(r["matmul_peak"] for r in runs)
-    results = [
-        min((r for r in runs if r["backbone"] == name), key=lambda r: r["step_seconds"])
-        for name in ("pointnet", "gp2e")
-    ]
+    kinds = [(name, p) for p in precisions for name in ("pointnet", "gp2e")]
+    runs = [measure({**base, "backbone": name, "precision": p}) for _ in range(rounds) for name, p in kinds]
+    peaks = {p: max(r["matmul_peaks"][p] for r in runs) for p in PRECISIONS}
+    results = {
+        (name, p): min((r for r in runs if (r["backbone"], r["precision"]) == (name, p)),
+                       key=lambda r: r["step_seconds"])
+        for name, p in kinds
+    }
 
     threads = args.threads or torch.get_num_threads()
     print(f"device {args.device}, {threads} threads, torch {torch.__version__}, N = {args.points}")
     print(f"load average before the run (other processes compete for the cores): {load}")
-    print(f"matmul peak (fp32 {base['matmul_size']}^3, best over all runs): {peak / 1e9:.1f} GFLOP/s")
+    print(f"matmul peaks ({base['matmul_size']}^3, best over all runs): fp32 {peaks['fp32'] / 1e9:.1f}, "
+          f"bf16 {peaks['bf16'] / 1e9:.1f} GFLOP/s (bf16 / fp32 = {peaks['bf16'] / peaks['fp32']:.1f}x)")
     print(
-        f"{'backbone':<9} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'GFLOP/step':>11} "
-        f"{'GFLOP/s':>8} {'of peak':>8} {'median ms':>9} {'cpu s':>6} {'peak mem':>9} {'step rise':>9}"
+        f"{'backbone':<9} {'prec':>4} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'GFLOP/step':>11} "
+        f"{'GFLOP/s':>8} {'of fp32':>8} {'of bf16':>8} {'median ms':>9} {'cpu s':>6} {'peak mem':>9} "
+        f"{'step rise':>9}"
     )
-    for r in results:
+    for r in results.values():
         config = PolicyConfig(backbone=r["backbone"], gp2e=GP2EConfig(**r["gp2e"]))
         forward = forward_flops(config, r["points"], STATE_DIM, ACTION_DIM)
         r["step_flops"] = 3 * r["batch"] * sum(forward.values()) + ADAM_FLOPS * r["parameters"]
         r["achieved"] = r["step_flops"] / r["step_seconds"]
         rise = f"{r['rise_bytes'] / 2**30:.2f} GiB" if "rise_bytes" in r else "-"
         print(
-            f"{r['backbone']:<9} {r['batch']:>5} {1e3 * r['step_seconds']:>9.1f} "
+            f"{r['backbone']:<9} {r['precision']:>4} {r['batch']:>5} {1e3 * r['step_seconds']:>9.1f} "
             f"{r['batch'] / r['step_seconds']:>10.1f} {r['step_flops'] / 1e9:>11.1f} "
-            f"{r['achieved'] / 1e9:>8.1f} "
-            f"{r['achieved'] / peak:>8.2f} {1e3 * r['median_step_seconds']:>9.1f} {r['cpu_seconds']:>6.2f} "
-            f"{r['peak_bytes'] / 2**30:>5.2f} GiB {rise:>9}"
+            f"{r['achieved'] / 1e9:>8.1f} {r['achieved'] / peaks['fp32']:>8.2f} "
+            f"{r['achieved'] / peaks['bf16']:>8.2f} {1e3 * r['median_step_seconds']:>9.1f} "
+            f"{r['cpu_seconds']:>6.2f} {r['peak_bytes'] / 2**30:>5.2f} GiB {rise:>9}"
         )
         shares = ", ".join(f"{k} {v / sum(forward.values()):.0%}" for k, v in forward.items())
         print(f"    forward FLOPs: {shares}")
-    print(f"memory: {results[0]['kind']}")
+    print(f"memory: {next(iter(results.values()))['kind']}")
 
-    pointnet, gp2e = results
-    ratio = (gp2e["step_seconds"] / gp2e["batch"]) / (pointnet["step_seconds"] / pointnet["batch"])
-    of_peak = gp2e["achieved"] / peak
+    trained = precisions[-1]  # the precision training runs in here: bf16 where it was timed
+    pointnet, gp2e = results[("pointnet", trained)], results[("gp2e", trained)]
+    ratio = per_sample(gp2e) / per_sample(pointnet)
+    of_peak = gp2e["achieved"] / peaks[trained]
     same_batch = "" if gp2e["batch"] == pointnet["batch"] else " (per sample, batches differ)"
     print(
-        f"GP2E / PointNet step time{same_batch}: {ratio:.2f}x  target <= {STEP_RATIO_TARGET}x: "
+        f"GP2E / PointNet step time, {trained}{same_batch}: {ratio:.2f}x  target <= {STEP_RATIO_TARGET}x: "
         f"{verdict(ratio <= STEP_RATIO_TARGET)}"
     )
     print(
-        f"GP2E achieved / matmul peak: {of_peak:.2f}  target >= {GP2E_TARGET_OF_PEAK}: "
+        f"GP2E achieved / {trained} matmul peak: {of_peak:.2f}  target >= {GP2E_TARGET_OF_PEAK}: "
         f"{verdict(of_peak >= GP2E_TARGET_OF_PEAK)}"
     )
+    if len(precisions) == 2:
+        for name in ("pointnet", "gp2e"):
+            speedup = per_sample(results[(name, "fp32")]) / per_sample(results[(name, "bf16")])
+            target = f"  target >= {BF16_SPEEDUP_TARGET}x: {verdict(speedup >= BF16_SPEEDUP_TARGET)}" \
+                if name == "gp2e" else ""
+            print(f"{name} bf16 / fp32 speed-up: {speedup:.2f}x{target}")
+
+
+def per_sample(result: dict[str, Any]) -> float:
+    return result["step_seconds"] / result["batch"]
 
 
 if __name__ == "__main__":

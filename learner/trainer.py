@@ -184,7 +184,16 @@ class Trainer:
         return (weights / weights.mean()).to(self.device)
 
     def _new_optimizer(self) -> torch.optim.Adam:
-        return torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate(self.step))
+        """Adam with one parameter group, or two when GP2E's position bias has its own lr scale."""
+        scale = self.policy_config.gp2e.position_bias_lr_scale if self.policy_config.backbone == "gp2e" else 1
+        base = self.learning_rate(self.step)
+        if scale == 1:
+            return torch.optim.Adam(self.policy.parameters(), lr=base)
+        bias, rest = [], []
+        for name, parameter in self.policy.named_parameters():
+            (bias if name.startswith("backbone.position_bias.") else rest).append(parameter)
+        return torch.optim.Adam([{"params": rest, "lr_scale": 1.0},
+                                 {"params": bias, "lr_scale": scale, "lr": base * scale}], lr=base)
 
     def learning_rate(self, step: int) -> float:
         """The learning rate of ``step``: a function of the step alone, so resuming needs no state."""
@@ -216,7 +225,7 @@ class Trainer:
             loss = (torch.square(mean.float() - batch["action"]) * self.loss_weights).mean()
         if self.config.lr_schedule != "constant":
             for group in self.optimizer.param_groups:
-                group["lr"] = self.learning_rate(self.step)
+                group["lr"] = self.learning_rate(self.step) * group.get("lr_scale", 1.0)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -180,3 +180,22 @@ def test_amp_auto_follows_the_hardware():
     assert Trainer(trainer_config(amp=False), PolicyConfig(), make_source()).amp is False
     with pytest.raises(ConfigError, match="amp"):
         from_dict(TrainerConfig, {"amp": "sometimes"})
+
+
+def test_position_bias_scale_and_its_own_learning_rate():
+    from common.policy import GP2EConfig
+
+    gp2e = GP2EConfig(position_bias_init_std=0.5, position_bias_lr_scale=10)
+    config = PolicyConfig(backbone="gp2e", gp2e=gp2e)
+    trainer = Trainer(trainer_config(lr=1e-3), config, make_source())
+    bias = trainer.policy.backbone.position_bias
+    amplitudes = torch.cat([bias.cos_amplitude.flatten(), bias.sin_amplitude.flatten()])
+    assert 0.25 < amplitudes.std().item() < 0.9
+    groups = trainer.optimizer.param_groups
+    assert [group["lr"] for group in groups] == pytest.approx([1e-3, 1e-2])
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in bias.parameters()}
+    before = bias.cos_amplitude.detach().clone()
+    trainer.train_round()
+    assert not torch.equal(before, bias.cos_amplitude)
+    default = Trainer(trainer_config(), PolicyConfig(backbone="gp2e"), make_source())
+    assert len(default.optimizer.param_groups) == 1

@@ -27,11 +27,20 @@ class GP2EConfig:
     fourier_frequencies: int = 8
     # Initial frequency spread in radians per metre; 10 means wavelengths of roughly half a metre.
     fourier_init_scale: float = 10.0
+    # Std of the initial Fourier amplitudes: at 0.02 the bias starts with a logit spread of ~0.05 and,
+    # measured on the canary, stays there while the content logits grow to 3-5. Larger values (or a
+    # larger learning rate for the bias, position_bias_lr_scale) let it shape the attention.
+    position_bias_init_std: float = 0.02
+    # The position bias parameters learn at trainer.lr times this.
+    position_bias_lr_scale: float = 1.0
     mlp_hidden: int = 16
     # Queries per chunk for the "mlp" bias, bounding its N x N working set to query_chunk x N.
     query_chunk: int = 256
 
     def __post_init__(self) -> None:
+        if not self.position_bias_init_std >= 0 or not self.position_bias_lr_scale > 0:
+            raise ValueError("position_bias_init_std must be >= 0 and position_bias_lr_scale > 0, got "
+                             f"{self.position_bias_init_std}, {self.position_bias_lr_scale}")
         for name in ("key_dim", "value_dim", "num_heads", "fourier_frequencies", "mlp_hidden", "query_chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")

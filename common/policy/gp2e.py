@@ -92,11 +92,12 @@ def fused_attention(
 class FourierRelativeBias(nn.Module):
     """b_h(x_i - x_j) as a learned Fourier series, returned as query and key columns whose dot is B."""
 
-    def __init__(self, num_heads: int, num_frequencies: int, init_scale: float) -> None:
+    def __init__(self, num_heads: int, num_frequencies: int, init_scale: float,
+                 amplitude_std: float = POSITION_BIAS_INIT_STD) -> None:
         super().__init__()
         self.frequencies = nn.Parameter(torch.randn(num_frequencies, 3) * init_scale)
-        self.cos_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * POSITION_BIAS_INIT_STD)
-        self.sin_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * POSITION_BIAS_INIT_STD)
+        self.cos_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * amplitude_std)
+        self.sin_amplitude = nn.Parameter(torch.randn(num_heads, num_frequencies) * amplitude_std)
 
     def forward(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz (B, N, 3) -> query columns (B, H, N, 2M) and key columns (B, H, N, 2M)."""
@@ -152,7 +153,8 @@ class GP2E(nn.Module):
         self.position_bias: FourierRelativeBias | MLPRelativeBias | None = None
         if config.position_bias == "fourier":
             self.position_bias = FourierRelativeBias(
-                config.num_heads, config.fourier_frequencies, config.fourier_init_scale
+                config.num_heads, config.fourier_frequencies, config.fourier_init_scale,
+                config.position_bias_init_std,
             )
         elif config.position_bias == "mlp":
             self.position_bias = MLPRelativeBias(config.num_heads, config.mlp_hidden)

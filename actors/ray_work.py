@@ -20,6 +20,7 @@ from typing import Any
 from common.envs.errors import EnvError
 
 DEFAULT_MAX_ATTEMPTS = 3
+WORKER_NICENESS_VARIABLE = "RAY_worker_niceness"  # read by the raylet when it starts workers
 
 
 def connect_ray(address: str | None, num_cpus: int | None = None, dashboard: bool = False,
@@ -29,6 +30,11 @@ def connect_ray(address: str | None, num_cpus: int | None = None, dashboard: boo
     Reuses a Ray already initialised in this process (tests, a caller that connected itself). A local
     Ray started with ``dashboard`` serves it on 127.0.0.1; its dashboard process also writes Ray's
     metrics service-discovery file for Prometheus.
+
+    A local Ray's workers run at the driver's priority (Ray's default is niceness 15): on a small CPU
+    machine the learner's torch threads otherwise starve the env actors, measured on 2 cores as 5 % of a
+    core each against two learners, and evaluations arrive only after training ends. A cluster's nodes
+    keep their own setting; ``RAY_worker_niceness`` set by the user wins.
     """
     import ray
 
@@ -40,6 +46,7 @@ def connect_ray(address: str | None, num_cpus: int | None = None, dashboard: boo
     if address:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=log_to_driver)
     else:
+        os.environ.setdefault(WORKER_NICENESS_VARIABLE, "0")
         ray.init(num_cpus=num_cpus, include_dashboard=dashboard, dashboard_host="127.0.0.1",
                  runtime_env=runtime_env, log_to_driver=log_to_driver)
 

@@ -26,7 +26,7 @@ class RunSection:
     out_dir: str = "runs"
     seed: int = 0
     device: str = "auto"
-    max_steps: int = 1500
+    max_steps: int = 3000
     torch_threads: int = 0
     max_pending_evals: int = 2
 
@@ -45,7 +45,7 @@ class DataSection:
 
     shards: str = "data/PickCube-v0/shards"
     demos: str = "data/PickCube-v0/demos/trajectory.h5"
-    generate_episodes: int = 20
+    generate_episodes: int = 100
     workers: int = 2
     val_fraction: float = 0.1
     # The held-out episodes depend on this alone, never on run.seed: runs over training seeds share a split.
@@ -85,7 +85,7 @@ class MetricsSection:
 
 
 def _quickstart_env() -> EnvConfig:
-    return EnvConfig(task="PickCube-v0", n_points=256, sim_device="auto")
+    return EnvConfig(task="PickCube-v0", n_points=256, sim_device="auto", goal_points=50)
 
 
 def _quickstart_policy() -> PolicyConfig:
@@ -93,16 +93,16 @@ def _quickstart_policy() -> PolicyConfig:
 
 
 def _quickstart_trainer() -> TrainerConfig:
-    return TrainerConfig(batch_size=32, updates_per_round=50, validation_batch_size=128)
+    return TrainerConfig(batch_size=64, updates_per_round=100, validation_batch_size=256)
 
 
 def _quickstart_controller() -> ControllerConfig:
-    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_one_max_steps=600,
-                            stage_two_max_steps=600)
+    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_one_max_steps=2000,
+                            stage_two_max_steps=1000)
 
 
 def _quickstart_eval() -> EvalConfig:
-    return EvalConfig(episodes=10, eval_every=2, num_actors=2, max_episode_steps=100)
+    return EvalConfig(episodes=10, eval_every=5, num_actors=2, max_episode_steps=200)
 
 
 @dataclass

@@ -70,10 +70,12 @@ def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataS
     if meta.n_points < env.n_points:
         raise ConfigError(f"env.n_points: {env.n_points} is more than the shards in {shard_dir} store "
                           f"({meta.n_points}); convert with --n-points {env.n_points} or more")
-    if env.goal_points and env.goal_points != meta.goal_points:
-        raise ConfigError(f"env.goal_points: {env.goal_points} does not match the shards in {shard_dir} "
-                          f"(goal_points = {meta.goal_points}); convert with --goal-points {env.goal_points}")
+    goal_points = env.effective_goal_points
+    if goal_points and goal_points != meta.goal_points:
+        raise ConfigError(f"env.goal_points: {goal_points} does not match the shards in {shard_dir} "
+                          f"(goal_points = {meta.goal_points}); convert with --goal-points {goal_points}, "
+                          "or set env.goal_points=0")
     config = LoaderConfig(val_fraction=data.val_fraction, split_seed=data.split_seed,
                           max_resident_transitions=data.max_resident_transitions, points=env.n_points,
-                          goal_points=env.goal_points > 0, xyz_jitter=data.xyz_jitter)
+                          goal_points=goal_points > 0, xyz_jitter=data.xyz_jitter)
     return ShardBatchSource([shard_dir], seed=seed, config=config)

@@ -22,6 +22,8 @@ SOFT_BODY_TASKS = ("Fill-v0", "Hang-v0", "Excavate-v0", "Pour-v0", "Pinch-v0", "
 CANARY_TASK = "PickCube-v0"
 TASKS = (*SOFT_BODY_TASKS, CANARY_TASK)
 LEVEL_ASSET_TASKS = {"Pinch-v0": "pinch", "Write-v0": "write"}
+# Tasks whose observation carries a goal_pos extra, the only ones env.goal_points applies to.
+GOAL_POSITION_TASKS = (CANARY_TASK,)
 SETUP_COMMAND = cpu_path.SETUP_COMMAND
 
 
@@ -36,7 +38,7 @@ class EnvConfig:
     n_points: int = 1200
     obs_frame: ObsFrame = "ee"
     include_goal_image: bool = False
-    # Points marking the goal position, appended to the cloud (rigid goal tasks such as PickCube-v0).
+    # Points marking the goal position, appended to the cloud on GOAL_POSITION_TASKS (ignored elsewhere).
     goal_points: int = 0
     level_dir: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -48,6 +50,12 @@ class EnvConfig:
         if self.n_points < 1 or self.goal_points < 0:
             raise EnvError(f"n_points must be >= 1 and goal_points >= 0, got {self.n_points}, "
                            f"{self.goal_points}")
+
+
+    @property
+    def effective_goal_points(self) -> int:
+        """The goal points this env's clouds really carry."""
+        return self.goal_points if self.task in GOAL_POSITION_TASKS else 0
 
 
 def check_task(task: str) -> None:

@@ -77,6 +77,12 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
     assert steps == sorted(steps) and max(steps) >= 30
     assert best["metadata"]["env"]["n_points"] == 256
+    # The quickstart's data and state encoding: 2 x 256 points stored, 50 goal points, qvel hidden, and
+    # the encoder's statistics fitted from the training split and saved with the weights.
+    assert (manifest["meta"]["n_points"], manifest["meta"]["goal_points"]) == (512, 50)
+    assert best["policy_config"]["qvel"] == "drop" and best["metadata"]["env"]["goal_points"] == 50
+    assert best["model"]["state_encoder.qvel_mask"].sum().item() == 9
+    assert not torch.all(best["model"]["state_encoder.std"] == 1)
 
     evaluation = subprocess.run(
         [sys.executable, "-m", "evaluator.main", "--checkpoint", str(run_dir / "best.pt"), "--episodes", "2",

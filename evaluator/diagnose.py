@@ -24,6 +24,7 @@ own. Three measurements tell these apart, on one process and one simulator (no R
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -193,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from common.config import from_dict
     from common.data.demos import open_demos
+    from common.data.loader import PointSampler
     from common.data.shards import open_dataset
     from common.envs import EnvConfig, make_env
     from learner.checkpoint import load_checkpoint, policy_from_payload
@@ -207,15 +209,20 @@ def main(argv: list[str] | None = None) -> int:
                           "in checkpoints")
     env_config = from_dict(EnvConfig, trained_env)
     dataset = open_dataset(args.shards)
-    if dataset.meta.n_points != env_config.n_points or dataset.meta.obs_frame != env_config.obs_frame:
+    if dataset.meta.n_points < env_config.n_points or dataset.meta.obs_frame != env_config.obs_frame:
         raise ConfigError(f"{args.shards} holds {dataset.meta.n_points} points in the "
                           f"{dataset.meta.obs_frame} frame, the checkpoint expects {env_config.n_points} "
                           f"in {env_config.obs_frame}")
+    # The clouds as the policy saw them in validation: the first n_points stored, goal points as trained.
+    sampler = PointSampler.for_dataset(dataset.meta, env_config.n_points,
+                                       keep_goal_points=env_config.effective_goal_points > 0)
     demos = open_demos(args.demos, expect_env_id=env_config.task)
     policy = policy_from_payload(payload)
     blocks = []
     for block in dataset.episodes():
-        blocks.append(block)
+        clouds = {"xyz": block.xyz, "rgb": block.rgb}
+        sampler.validation(clouds)
+        blocks.append(dataclasses.replace(block, **clouds))
         if len(blocks) == args.episodes:
             break
     demo_seeds = [demos[block.episode_id].reset_args()[0] for block in blocks]

@@ -263,7 +263,7 @@ def test_xyz_jitter_moves_scene_points_only(goal_dataset_dir: Path) -> None:
 
 
 def test_more_points_than_stored_is_a_clear_error(goal_dataset_dir: Path) -> None:
-    with pytest.raises(ValueError, match="stores 16 points per cloud"):
+    with pytest.raises(ValueError, match="store 16 points per cloud"):
         make_source(goal_dataset_dir, points=POINTS + 1)
 
 

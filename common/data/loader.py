@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.data.shards import Dataset, ShardError, check_compatible, open_dataset
+from common.data.shards import Dataset, DatasetMeta, ShardError, check_compatible, open_dataset
 
 _SHARD_ORDER_STREAM, _ROW_ORDER_STREAM, _POINT_STREAM = 0, 1, 2
 _BATCH_KEYS = ("xyz", "rgb", "state", "action")
@@ -150,6 +150,18 @@ class PointSampler:
     keep_goal_points: bool
     xyz_jitter: float
     seed: int
+
+    @classmethod
+    def for_dataset(cls, meta: DatasetMeta, points: int | None, keep_goal_points: bool,
+                    xyz_jitter: float = 0.0, seed: int = 0) -> PointSampler:
+        """The sampler that hands ``points`` per cloud part of ``meta``'s shards to a policy."""
+        points = meta.n_points if points is None else points
+        if points > meta.n_points:
+            raise ValueError(f"the shards store {meta.n_points} points per cloud, fewer than the {points} "
+                             f"asked for; convert with --n-points {points} or more")
+        return cls(stored=meta.n_points, points=points, cloud_parts=2 if meta.goal_cloud else 1,
+                   goal_points=meta.goal_points, keep_goal_points=keep_goal_points, xyz_jitter=xyz_jitter,
+                   seed=seed)
 
     @property
     def is_identity(self) -> bool:
@@ -273,14 +285,11 @@ class ShardBatchSource:
         self.action_dim = meta.action_dim
         self.action_low = np.asarray(meta.action_low, dtype=np.float32)
         self.action_high = np.asarray(meta.action_high, dtype=np.float32)
-        points = meta.n_points if self.config.points is None else self.config.points
-        if points > meta.n_points:
-            raise ValueError(f"{path_list[0]} stores {meta.n_points} points per cloud, fewer than the "
-                             f"{points} asked for; convert with --n-points {points} or more")
-        self.point_sampler = PointSampler(
-            stored=meta.n_points, points=points, cloud_parts=2 if meta.goal_cloud else 1,
-            goal_points=meta.goal_points, keep_goal_points=self.config.goal_points,
-            xyz_jitter=self.config.xyz_jitter, seed=seed)
+        try:
+            self.point_sampler = PointSampler.for_dataset(meta, self.config.points, self.config.goal_points,
+                                                          self.config.xyz_jitter, seed)
+        except ValueError as exc:
+            raise ValueError(f"{path_list[0]}: {exc}") from None
         self.points_per_obs = self.point_sampler.points_per_obs
         self.qvel_dims = meta.dims_of("state", "qvel")
         self.gripper_dims = meta.dims_of("action", "gripper")

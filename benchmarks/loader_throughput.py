@@ -6,7 +6,8 @@ streaming: the rate includes reading, sha256 checks, decompression and window sw
 gathering from memory. The trainer's rate is one PointNet training step (forward, MSE, backward, Adam)
 at batch 256 measured in this process with ``learner.trainer.Trainer``, unless ``--trainer-steps-per-s``
 gives it. Also shown: the time the learner waited per step in a short run where it really trains on
-the loader's batches (prefetch on).
+the loader's batches (prefetch on). The shards store ``--stored-factor`` times N points per cloud, as
+the learner's shards do (``data.stored_points_factor``), so every batch also draws its N-point subsets.
 
 Run: ``python -m benchmarks.loader_throughput`` (prints the ratio and PASS/MISS; target >= 10).
 """
@@ -99,7 +100,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="device of the measured training step")
     parser.add_argument("--episodes", type=int, default=24)
     parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--points", type=int, default=1200)
+    parser.add_argument("--points", type=int, default=1200, help="points per cloud the policy sees")
+    parser.add_argument("--stored-factor", type=int, default=2,
+                        help="points stored per cloud, as a multiple of --points (default 2, the learner's)")
     parser.add_argument("--shard-transitions", type=int, default=600)
     parser.add_argument("--budget", type=int, default=2400, help="max_resident_transitions")
     parser.add_argument("--batches", type=int, default=200)
@@ -107,13 +110,16 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as scratch:
         root = Path(scratch) / "shards"
-        write_dataset(root, args.episodes, args.steps, args.points, args.shard_transitions)
-        config = LoaderConfig(max_resident_transitions=args.budget, schedule_batch_size=BATCH)
+        stored = args.points * args.stored_factor
+        write_dataset(root, args.episodes, args.steps, stored, args.shard_transitions)
+        config = LoaderConfig(max_resident_transitions=args.budget, schedule_batch_size=BATCH,
+                              points=args.points)
         with ShardBatchSource(root, seed=0, config=config) as source:
             loader_rate, last_batch = loader_batches_per_second(source, args.batches)
             print(
                 f"data: {args.episodes} synthetic soft-body-like episodes x {args.steps} steps, "
-                f"{args.points} points, {len(source.datasets[0].shards)} shards of "
+                f"{stored} points stored, {args.points} drawn per batch, "
+                f"{len(source.datasets[0].shards)} shards of "
                 f"~{args.shard_transitions} transitions; "
                 f"budget {args.budget} resident transitions (peak {source.peak_resident_transitions}), "
                 f"{source.shards_loaded} shard loads in {args.batches} batches"

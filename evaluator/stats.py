@@ -109,6 +109,19 @@ def format_table(results: Mapping[str, Mapping[str, Sequence[float]]], digits: i
     return "\n".join(lines)
 
 
+def difference_interval(successes: int, episodes: int, reference_successes: int, reference_episodes: int,
+                        confidence: float = 0.95) -> tuple[float, float]:
+    """Interval of the difference of two independent success rates (first minus reference), Newcombe's
+    hybrid score method: it combines the two Wilson intervals, so it stays inside [-1, 1] and behaves at
+    0 and 1 successes, unlike the plain normal approximation."""
+    rate, reference = successes / episodes, reference_successes / reference_episodes
+    low, high = wilson_interval(successes, episodes, confidence)
+    reference_low, reference_high = wilson_interval(reference_successes, reference_episodes, confidence)
+    difference = rate - reference
+    return (difference - math.hypot(rate - low, reference_high - reference),
+            difference + math.hypot(high - rate, reference - reference_low))
+
+
 @dataclass(frozen=True)
 class PairedComparison:
     """Two versions evaluated on the same seeds: per-seed agreement and McNemar's exact p-value."""

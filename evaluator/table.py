@@ -7,6 +7,11 @@ table gives success mean ± std over each group's training seeds; the second one
 success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch, the last
 validation loss and the wall times. Nothing is re-evaluated, so the tables are exactly the numbers
 the runs wrote.
+
+``--ablation`` instead makes one row per run, named by its directory, against the first RUN_DIR as the
+reference: success with its 95% Wilson interval, the difference to the reference with its 95%
+interval (Newcombe), and, where both were evaluated on the same seeds, McNemar's exact p-value over
+the seeds on which exactly one of the two succeeded.
 """
 
 from __future__ import annotations
@@ -21,7 +26,13 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from evaluator.report import RunRecords
-from evaluator.stats import format_mean_std, format_table, wilson_interval
+from evaluator.stats import (
+    difference_interval,
+    format_mean_std,
+    format_table,
+    paired_comparison,
+    wilson_interval,
+)
 
 DEFAULT_EVAL_FILE = "eval_best.json"
 METHOD_NAMES = {
@@ -48,6 +59,7 @@ class SeedRun:
     training_seconds: float
     wall_seconds: float
     last_validation_loss: float | None
+    episode_successes: dict[int, bool]  # seed -> success, over every evaluated episode
 
     @property
     def success_rate(self) -> float:
@@ -81,7 +93,9 @@ def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> Se
                    chosen=summary.get("best") or {}, steps=int(summary["steps"]),
                    switch_step=switch.get("at_step"), training_seconds=float(summary["training_seconds"]),
                    wall_seconds=float(summary["wall_seconds"]),
-                   last_validation_loss=losses[-1] if losses else None)
+                   last_validation_loss=losses[-1] if losses else None,
+                   episode_successes={int(episode["seed"]): bool(episode["success"])
+                                      for record in evaluations for episode in record.get("results", [])})
 
 
 def group_runs(runs: list[SeedRun]) -> dict[str, dict[str, list[SeedRun]]]:
@@ -139,6 +153,30 @@ def runs_table(runs: list[SeedRun]) -> str:
     return "\n".join(lines)
 
 
+def ablation_table(runs: list[SeedRun]) -> str:
+    """One row per run against the first: success, difference with its interval, paired p-value."""
+    reference = runs[0]
+    lines = ["| run | method | success (95% CI) | difference to " + reference.run_dir.name + " (95% CI) "
+             "| paired p (McNemar) | steps | last validation loss |", "|---" * 7 + "|"]
+    for run in runs:
+        low, high = wilson_interval(run.successes, run.episodes)
+        success = f"{run.successes}/{run.episodes} = {run.success_rate:.2f} ({low:.2f}–{high:.2f})"
+        if run is reference:
+            difference, paired = "reference", ""
+        else:
+            low, high = difference_interval(run.successes, run.episodes, reference.successes,
+                                            reference.episodes)
+            difference = f"{run.success_rate - reference.success_rate:+.2f} ({low:+.2f} to {high:+.2f})"
+            seeds, reference_seeds = run.episode_successes.keys(), reference.episode_successes.keys()
+            same_seeds = bool(seeds) and seeds == reference_seeds
+            paired = (f"{paired_comparison(run.episode_successes, reference.episode_successes).p_value:.2f}"
+                      if same_seeds else "other seeds")
+        loss = "n/a" if run.last_validation_loss is None else f"{run.last_validation_loss:.4f}"
+        lines.append(f"| {run.run_dir.name} | {run.method} | {success} | {difference} | {paired} "
+                     f"| {run.steps:,} | {loss} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluator.table", description=__doc__.split("\n\n")[0]
                                      .split(": ", 1)[1], epilog=__doc__.split("\n\n")[1],
@@ -147,10 +185,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-file", default=DEFAULT_EVAL_FILE,
                         help="the evaluator.main --json file inside each run directory "
                         f"(default {DEFAULT_EVAL_FILE})")
-    parser.add_argument("--markdown", metavar="OUT", help="also write both tables to this Markdown file")
+    parser.add_argument("--markdown", metavar="OUT", help="also write the tables to this Markdown file")
+    parser.add_argument("--ablation", action="store_true",
+                        help="one row per run against the first RUN_DIR (an ablation from one reference)")
     args = parser.parse_args(argv)
     runs = [load_seed_run(run_dir, args.eval_file) for run_dir in args.run_dirs]
-    text = f"{success_table(runs)}\n\n{runs_table(runs)}\n"
+    if args.ablation:
+        text = ablation_table(runs) + "\n"
+    else:
+        text = f"{success_table(runs)}\n\n{runs_table(runs)}\n"
     print(text, end="")
     if args.markdown:
         write_atomically(args.markdown, text)

@@ -9,6 +9,7 @@ import pytest
 from evaluator.stats import (
     adjusted_standard_error,
     clopper_pearson_interval,
+    difference_interval,
     format_mean_std,
     format_table,
     mean_std,
@@ -139,3 +140,11 @@ def test_paired_comparison_is_symmetric():
 def test_paired_comparison_needs_the_same_seeds():
     with pytest.raises(ValueError, match="same seeds"):
         paired_comparison({1: True, 2: False}, {1: True, 3: False})
+
+
+def test_difference_interval_matches_newcombes_worked_example():
+    # Newcombe (1998), Statistics in Medicine 17:873, example (a): 56/70 vs 48/80, method 10.
+    low, high = difference_interval(56, 70, 48, 80)
+    assert (round(low, 4), round(high, 4)) == (0.0524, 0.3339)
+    low, high = difference_interval(0, 10, 10, 10)
+    assert -1.0 <= low < high < 0

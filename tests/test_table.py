@@ -88,3 +88,23 @@ def test_unevaluated_run_is_one_line_naming_the_command_and_exit_2(tmp_path):
     assert len(message.splitlines()) == 1 and message.startswith("error: ")
     assert f"python -m evaluator.main --checkpoint {run_dir / 'best.pt'}" in message
     assert not out.exists()
+
+
+def test_ablation_rows_against_the_first_run_with_paired_seeds(tmp_path):
+    def evaluated(name: str, backbone: str, outcomes: list[bool]) -> Path:
+        run_dir = write_run(tmp_path / name, backbone, False, 0, [sum(outcomes)], episodes=len(outcomes))
+        records = [{"version": 1, "successes": sum(outcomes), "episodes": len(outcomes),
+                    "results": [{"seed": 200_000 + i, "success": s} for i, s in enumerate(outcomes)]}]
+        (run_dir / table.DEFAULT_EVAL_FILE).write_text(json.dumps(records))
+        return run_dir
+
+    reference = evaluated("full", "pointnet", [True] * 6 + [False] * 4)
+    worse = evaluated("raw", "pointnet", [True] * 2 + [False] * 8)
+    other = evaluated("gp2e", "gp2e", [True] * 6 + [False] * 4)
+    runs = [table.load_seed_run(path) for path in (reference, worse, other)]
+    rows = table.ablation_table(runs).splitlines()
+    assert rows[0].startswith("| run | method | success (95% CI) | difference to ")
+    assert "| 6/10 = 0.60 (0.31–0.83) | reference |" in rows[2]
+    # 4 seeds where only the reference succeeds, none the other way: McNemar 2 * 0.5^4.
+    assert "| -0.40 (" in rows[3] and "| 0.12 |" in rows[3]
+    assert "| +0.00 (" in rows[4] and "| 1.00 |" in rows[4] and "III: GP2E" in rows[4]

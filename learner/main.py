@@ -59,8 +59,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         prog="python -m learner.main",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=__doc__.split("\n\n")[0].split(": ", 1)[1] + "\n\n" + __doc__.split("\n\n")[1],
-        epilog="With no arguments it runs the CPU quickstart: PickCube-v0 (the canary task) with scripted\n"
-        "demos generated if absent, GP2E with two-stage fine-tuning, 6 to 20 minutes on 2 cores.\n"
+        epilog="With no arguments it runs the CPU quickstart: PickCube-v0 (the canary task) with 100\n"
+        "scripted demos generated if absent, GP2E with two-stage fine-tuning, about half an hour on 2\n"
+        "quiet cores.\n"
         "Presets for the paper's methods and tasks are in configs/.\n\n"
         "Config keys (TOML tables; set any of them with --set section.key=value):\n" + describe_keys(),
     )

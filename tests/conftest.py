@@ -15,12 +15,15 @@ def ray_cluster():
 
 @pytest.fixture(scope="session")
 def canary_shards(tmp_path_factory):
-    """Shards of PickCube-v0 random-action episodes, processed like real demos (256 points, ee frame).
+    """Shards of PickCube-v0 random-action episodes, processed like real demos with the quickstart's env
+    (256 points, ee frame, 50 goal points; state and action layouts, so qvel can be dropped).
 
     They exercise the service (loader, trainer, evaluator, controller), not learning.
     """
+    import dataclasses
+
     from common.data.smoke import write_random_action_shards
-    from common.envs import EnvConfig
+    from learner.config import RunConfig
 
     out = tmp_path_factory.mktemp("canary") / "shards"
-    return write_random_action_shards(out, EnvConfig(task="PickCube-v0", sim_device="cpu", n_points=256))
+    return write_random_action_shards(out, dataclasses.replace(RunConfig().env, sim_device="cpu"))

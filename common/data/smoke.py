@@ -31,13 +31,16 @@ def write_random_action_shards(out_dir: str | Path, env_config: EnvConfig, episo
                 obs, _, _, _, info = env.step(action)
                 successes.append(bool(info["success"]))
             if writer is None:
+                goal_points = env_config.effective_goal_points
                 meta = DatasetMeta(task=env_config.task, control_mode=env_config.control_mode,
                                    obs_frame=env_config.obs_frame, n_points=env_config.n_points,
                                    state_dim=obs["state"].shape[0], action_dim=env.action_space.shape[0],
                                    action_low=tuple(float(x) for x in env.action_space.low),
                                    action_high=tuple(float(x) for x in env.action_space.high),
-                                   goal_cloud=obs["xyz"].shape[0] > env_config.n_points,
-                                   source="random-actions")
+                                   goal_cloud=obs["xyz"].shape[0] - goal_points > env_config.n_points,
+                                   source="random-actions", goal_points=goal_points,
+                                   state_layout=tuple(env.state_layout()),
+                                   action_layout=tuple(env.action_layout()))
                 writer = DatasetWriter(out_dir, meta)
             writer.add_episode(episode, stack_observations(observations), np.array(actions),
                                np.array(successes))

@@ -10,6 +10,7 @@ run's summary (loader wait + weights hand-off + polling, over the loop's time). 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 from common.data.smoke import write_random_action_shards
-from common.envs import EnvConfig
+from learner.config import RunConfig
 
 TARGET = 0.02
 
@@ -28,7 +29,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         shards = write_random_action_shards(Path(scratch) / "shards",
-                                            EnvConfig(task="PickCube-v0", sim_device="cpu", n_points=256))
+                                            dataclasses.replace(RunConfig().env, sim_device="cpu"))
         run_dir = Path(scratch) / "run"
         subprocess.run([sys.executable, "-m", "learner.main", "--run-dir", str(run_dir),
                         "--set", f"data.shards={shards}", "--set", f"run.max_steps={args.steps}",

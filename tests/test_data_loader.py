@@ -306,3 +306,13 @@ def test_learner_split_does_not_move_with_the_run_seed(goal_dataset_dir: Path) -
     finally:
         for source in (first, second, other_split):
             source.close()
+
+
+def test_state_statistics_cover_exactly_the_training_split(dataset_dir: Path) -> None:
+    with make_source(dataset_dir) as source:
+        mean, std = source.state_statistics()
+        validation = {episode_id for _, episode_id in source.validation_episodes}
+    states = np.concatenate([episode_columns(e, n)[0]["state"] for e, n in EPISODE_LENGTHS.items()
+                             if e not in validation]).astype(np.float64)
+    np.testing.assert_allclose(mean, states.mean(axis=0), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(std, states.std(axis=0), rtol=1e-6)

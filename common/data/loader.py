@@ -164,9 +164,9 @@ class PointSampler:
                    seed=seed)
 
     @property
-    def is_identity(self) -> bool:
-        return (self.points == self.stored and not self.xyz_jitter
-                and (self.keep_goal_points or not self.goal_points))
+    def cuts_nothing(self) -> bool:
+        """Every stored point reaches the policy (no subset drawn, no goal points dropped)."""
+        return self.points == self.stored and (self.keep_goal_points or not self.goal_points)
 
     @property
     def points_per_obs(self) -> int:
@@ -192,7 +192,7 @@ class PointSampler:
 
     def train(self, batch: dict[str, np.ndarray], step: int) -> None:
         """Resample and jitter the batch's clouds in place of its xyz and rgb (a function of seed, step)."""
-        if self.is_identity:
+        if self.cuts_nothing and not self.xyz_jitter:
             return
         rng = np.random.default_rng([self.seed, _POINT_STREAM, step])
         size = batch["xyz"].shape[0]
@@ -207,7 +207,7 @@ class PointSampler:
         batch["xyz"], batch["rgb"] = np.ascontiguousarray(xyz), np.ascontiguousarray(rgb)
 
     def validation(self, batch: dict[str, np.ndarray]) -> None:
-        if self.points == self.stored and (self.keep_goal_points or not self.goal_points):
+        if self.cuts_nothing:
             return
         xyz, rgb = self._cut(batch["xyz"], batch["rgb"], None)
         batch["xyz"], batch["rgb"] = np.ascontiguousarray(xyz), np.ascontiguousarray(rgb)
@@ -293,7 +293,6 @@ class ShardBatchSource:
         self.points_per_obs = self.point_sampler.points_per_obs
         self.qvel_dims = meta.dims_of("state", "qvel")
         self.gripper_dims = meta.dims_of("action", "gripper")
-        self.has_layouts = bool(meta.state_layout and meta.action_layout)
 
         keys = [(d.meta.source, e) for d in self.datasets for e in d.episode_lengths]
         train, validation = split_episodes(keys, self.config.val_fraction, self.config.split_seed)
@@ -431,17 +430,13 @@ class ShardBatchSource:
         total = np.zeros(self.state_dim)
         squares = np.zeros(self.state_dim)
         count = 0
-        for ref in self._shards:
+        for shard_id, ref in enumerate(self._shards):
             if ref.n_train == 0:
                 continue
-            dataset = self.datasets[ref.dataset_index]
-            for block in dataset.read_shard(dataset.shards[ref.shard_index]):
-                if (dataset.meta.source, block.episode_id) in self._validation_keys:
-                    continue
-                state = block.state.astype(np.float64)
-                total += state.sum(axis=0)
-                squares += np.square(state).sum(axis=0)
-                count += len(state)
+            state = self._read_train_rows(shard_id).arrays["state"].astype(np.float64)
+            total += state.sum(axis=0)
+            squares += np.square(state).sum(axis=0)
+            count += len(state)
         mean = total / count
         return mean, np.sqrt(np.maximum(squares / count - np.square(mean), 0.0))
 

@@ -1,6 +1,19 @@
-"""Shared fixtures: one real local Ray cluster per test session (token auth on, as Ray 2.61 defaults)."""
+"""Shared fixtures: one real local Ray cluster per test session (token auth on, as Ray 2.61 defaults),
+the canary shards, and single-threaded torch for modules of tiny tensors."""
 
 import pytest
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    """Tiny tensors gain nothing from threads, and a busy machine makes OpenMP barriers very slow.
+    A module opts in with ``pytestmark = pytest.mark.usefixtures("single_thread")``."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

@@ -19,13 +19,7 @@ ACTION_LOW = np.array([-1.0, -1.0, -0.01], dtype=np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 0.04], dtype=np.float32)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Tiny tensors gain nothing from threads, and a busy machine makes OpenMP barriers very slow."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def make_batch(batch: int, points: int, seed: int = 0) -> dict[str, torch.Tensor]:

@@ -23,12 +23,7 @@ QVEL_DIMS = (2, 3)
 GRIPPER_DIMS = (2,)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def make_source(seed: int = 0, **dims) -> InMemoryBatchSource:

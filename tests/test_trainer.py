@@ -39,13 +39,7 @@ CHECKPOINT_KEYS = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Tiny tensors gain nothing from threads, and a busy machine makes OpenMP barriers very slow."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def synthetic_arrays(seed: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -192,12 +192,12 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--episodes and --max-episode-steps must be at least 1")
     import torch
 
+    from common.checkpoint import load_checkpoint, policy_from_payload
     from common.config import from_dict
     from common.data.demos import open_demos
     from common.data.loader import PointSampler
     from common.data.shards import open_dataset
     from common.envs import EnvConfig, make_env
-    from learner.checkpoint import load_checkpoint, policy_from_payload
 
     torch.set_num_threads(1)
     if not Path(args.checkpoint).is_file():

@@ -75,9 +75,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--record-video must lie in 0..--episodes ({args.episodes})")
     from actors.env_actor import state_dict_to_numpy
     from actors.ray_work import connect_ray
+    from common.checkpoint import load_checkpoint
     from evaluator.service import EvalConfig, Evaluator
     from evaluator.stats import format_mean_std, format_table
-    from learner.checkpoint import load_checkpoint
 
     payloads = []
     for path in args.checkpoint:

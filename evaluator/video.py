@@ -24,7 +24,7 @@ def env_config_for(checkpoint: Path, task: str, env_config: EnvConfig | dict[str
     """The env the checkpoint was trained on: given, else recorded in the checkpoint, else its run's
     config.json (older checkpoints), else the task's defaults."""
     if env_config is None:
-        from learner.checkpoint import load_checkpoint
+        from common.checkpoint import load_checkpoint
 
         env_config = load_checkpoint(checkpoint).get("metadata", {}).get("env")
     if env_config is None:
@@ -51,8 +51,8 @@ def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out
     """
     import dataclasses
 
+    from common.checkpoint import policy_from_checkpoint
     from common.envs import make_env
-    from learner.checkpoint import policy_from_checkpoint
 
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():

@@ -54,13 +54,15 @@ def ensure_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: in
     return shard_dir
 
 
-def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataSection) -> ShardBatchSource:
-    """The loader, after checking the shards were made for this env's task, mode, frame and points.
+def check_training_shards(env: EnvConfig, shard_dir: Path, verify: bool = False) -> None:
+    """ConfigError unless the shards were made for this env's task, mode, frame and points; with
+    ``verify``, ShardError unless every shard reads back intact (run before a run directory is made).
 
     Shards may store more points per cloud than env.n_points (the loader resamples), and goal points
     the env does not ask for (the loader drops them).
     """
-    meta = open_dataset(shard_dir).meta
+    dataset = open_dataset(shard_dir)
+    meta = dataset.meta
     expected = {"task": env.task, "control_mode": env.control_mode, "obs_frame": env.obs_frame}
     for key, value in expected.items():
         if getattr(meta, key) != value:
@@ -75,6 +77,14 @@ def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataS
         raise ConfigError(f"env.goal_points: {goal_points} does not match the shards in {shard_dir} "
                           f"(goal_points = {meta.goal_points}); convert with --goal-points {goal_points}, "
                           "or set env.goal_points=0")
+    if verify:
+        dataset.verify()
+
+
+def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataSection) -> ShardBatchSource:
+    """The loader over shards that ``check_training_shards`` accepts for this env."""
+    check_training_shards(env, shard_dir)
+    goal_points = env.effective_goal_points
     config = LoaderConfig(val_fraction=data.val_fraction, split_seed=data.split_seed,
                           max_resident_transitions=data.max_resident_transitions, points=env.n_points,
                           goal_points=goal_points > 0, xyz_jitter=data.xyz_jitter)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from common.atomic import write_atomically
-from common.cli import run_cli
+from common.cli import USER_ERRORS, run_cli
 from common.config import ConfigError, apply_overrides, from_dict
 from learner.config import RunConfig, describe_keys, load_run_config
 
@@ -187,7 +187,7 @@ class Run:
             if version in finished:
                 self._held[version] = finished[version]
             elif self.version_path(version).is_file():
-                from learner.checkpoint import load_checkpoint
+                from common.checkpoint import load_checkpoint
 
                 payload = load_checkpoint(self.version_path(version))
                 self.evaluator.submit(version, payload["step"], payload["stage"],
@@ -358,7 +358,7 @@ class Run:
         best_path = None
         if best is not None and self.version_path(best.version).is_file():
             best_path = self.run_dir / "best.pt"
-            shutil.copyfile(self.version_path(best.version), best_path)
+            write_atomically(best_path, self.version_path(best.version).read_bytes())
         history = self.controller.history
         switch = next((r for r in history if r["decision"]["action"] == "switch_to_stage_two"), None)
         self._save_state()
@@ -439,10 +439,12 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(config.run.torch_threads)
-    from learner.data import ensure_shards
+    from learner.data import check_training_shards, ensure_shards
 
-    ensure_shards(config.env, config.data.shards, config.data.demos, config.data.generate_episodes,
-                  config.data.workers, address, config.data.stored_points_factor)
+    data = config.data
+    shard_dir = ensure_shards(config.env, data.shards, data.demos, data.generate_episodes, data.workers,
+                              address, data.stored_points_factor)
+    check_training_shards(config.env, shard_dir, verify=True)
     from actors.ray_work import connect_ray
 
     connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)
@@ -452,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.resume:
             write_atomically(run_dir / CONFIG_FILE, json.dumps(dataclasses.asdict(config), indent=1))
         run = Run(config, run_dir, resume=bool(args.resume))
-    except ConfigError:
+    except USER_ERRORS:
         if created:
             shutil.rmtree(run_dir, ignore_errors=True)
         raise

@@ -36,16 +36,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from common.config import from_dict, to_dict
-from common.data.source import BatchSource
-from common.policy import PolicyConfig, build_policy
-from learner.checkpoint import (
+from common.checkpoint import (
     CHECKPOINT_FORMAT,
     capture_rng_states,
     load_checkpoint,
     restore_rng_states,
     save_checkpoint,
 )
+from common.config import from_dict, to_dict
+from common.data.source import BatchSource
+from common.policy import PolicyConfig, build_policy
 
 logger = logging.getLogger(__name__)
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # glibc mallopt parameters (malloc.h)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -181,3 +182,18 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     assert summary["sessions"] == 2 and first_session["sessions"] == 1
     for counter in ("training_seconds", "wall_seconds"):
         assert summary[counter] > first_session[counter], f"{counter} restarted from zero on --resume"
+
+
+def test_damaged_shard_is_refused_before_the_run_dir_is_made(canary_shards, tmp_path):
+    shards = tmp_path / "shards"
+    shutil.copytree(canary_shards, shards)
+    victim = sorted(shards.glob("shard-*.msgpack"))[0]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    result = learner("--run-dir", str(tmp_path / "run"), "--set", f"data.shards={shards}", *SMALL_RUN,
+                     timeout=300)
+    message = result.stderr.strip()
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert len(message.splitlines()) == 1 and str(victim) in message and "sha256" in message
+    assert not (tmp_path / "run").exists()

@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from actors.env_actor import state_dict_to_numpy
+from common.checkpoint import STATE_ENCODER_KEYS, load_checkpoint, policy_from_checkpoint
 from common.config import ConfigError, from_dict
 from common.data.source import InMemoryBatchSource
 from common.policy import PolicyConfig, StateEncoder, build_policy
-from learner.checkpoint import STATE_ENCODER_KEYS, load_checkpoint, policy_from_checkpoint
 from learner.trainer import Trainer, TrainerConfig, bf16_is_fast
 
 POINTS, STATE_DIM, ACTION_DIM = 8, 6, 3

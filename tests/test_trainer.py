@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from common.checkpoint import policy_from_checkpoint
 from common.data.source import BatchSource, InMemoryBatchSource
 from common.policy import GP2EConfig, PolicyConfig
-from learner.checkpoint import policy_from_checkpoint
 from learner.trainer import Trainer, TrainerConfig
 
 POINTS, STATE_DIM, ACTION_DIM = 24, 6, 4

@@ -303,3 +303,23 @@ def test_stack_observations() -> None:
     steps = [{"xyz": np.zeros((4, 3)), "rgb": np.ones((4, 3)), "state": np.arange(2.0), "extra": 1}] * 3
     stacked = stack_observations(steps)
     assert set(stacked) == {"xyz", "rgb", "state"} and stacked["xyz"].shape == (3, 4, 3)
+
+
+def test_edited_manifest_is_refused(tmp_path: Path) -> None:
+    """A shard entry deleted from a finished manifest: refused, not trained on part of the data."""
+    root = write_dataset(tmp_path / "ds")
+    manifest_path = root / MANIFEST_NAME
+    manifest = json.loads(manifest_path.read_text())
+    assert manifest["n_shards"] > 1
+    manifest["shards"] = manifest["shards"][1:]
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(ShardError, match="n_shards, n_episodes, n_transitions, source_episode_ids disagree"):
+        open_dataset(root)
+
+    kept = manifest["shards"]
+    episode_ids = sorted(e["episode_id"] for shard in kept for e in shard["episodes"])
+    manifest.update(n_shards=len(kept), n_transitions=sum(shard["n_transitions"] for shard in kept),
+                    n_episodes=len(episode_ids), source_episode_ids=episode_ids)
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(ShardError, match="shard-00000.msgpack on disk but not in the finished manifest"):
+        open_dataset(root)

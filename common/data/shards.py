@@ -650,6 +650,19 @@ class Dataset:
             ) from None
         self.complete = bool(manifest.get("complete"))
         self.episode_lengths = {e: n for shard in self.shards for e, n in shard.episodes}
+        self._check_totals(manifest)
+
+    def _check_totals(self, manifest: Mapping[str, Any]) -> None:
+        """The manifest's totals must match its shard list: an edited manifest is refused, not half-read."""
+        derived = {"n_shards": len(self.shards), "n_episodes": len(self.episode_lengths),
+                   "n_transitions": self.n_transitions, "source_episode_ids": self.episode_ids}
+        wrong = [key for key, value in derived.items() if key in manifest and manifest[key] != value]
+        if wrong:
+            path = self.root / MANIFEST_NAME
+            raise ShardError(
+                f"{path}: {', '.join(wrong)} disagree with the shards it lists (edited by hand?); "
+                "reconvert the dataset", path,
+            )
 
     @property
     def n_transitions(self) -> int:
@@ -728,6 +741,13 @@ def open_dataset(path: str | Path, allow_incomplete: bool = False) -> Dataset:
             raise ShardError(
                 f"{root / shard.file}: shard listed in the manifest is missing", root / shard.file
             )
+    listed = {shard.file for shard in dataset.shards}
+    unlisted = sorted(p.name for p in root.glob("shard-*.msgpack") if p.name not in listed)
+    if dataset.complete and unlisted:
+        raise ShardError(
+            f"{root}: {', '.join(unlisted)} on disk but not in the finished manifest; reconvert the dataset "
+            "or move the stray shards away", manifest_path,
+        )
     return dataset
 
 

@@ -155,7 +155,8 @@ def test_every_dashboard_query_returns_series_from_a_real_run(ray_head, promethe
                "--set", "eval.eval_every=1", "--set", "eval.num_actors=2", "--set", "env.sim_device=cpu",
                "--set", "controller.force_switch_at_eval=2", "--set", "controller.patience=100",
                "--set", "controller.min_evals=100", "--set", "run.max_steps=100000",
-               "--set", "controller.stage_one_max_steps=100000", "--set", "controller.stage_two_max_steps=100000"]
+               "--set", "controller.stage_one_max_steps=100000",
+               "--set", "controller.stage_two_max_steps=100000"]
     log = open(tmp_path / "learner.log", "w")
     started = time.time()
     learner = subprocess.Popen(command, cwd=REPO, env=ray_head.env, stdout=log, stderr=subprocess.STDOUT,
@@ -183,7 +184,7 @@ def test_every_dashboard_query_returns_series_from_a_real_run(ray_head, promethe
     learner_log = (tmp_path / "learner.log").read_text()
     assert learner.returncode == 0, learner_log[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["stopped_by_signal"] == "SIGTERM", f"the run ended by itself before the test stopped it: {summary}"
+    assert summary["stopped_by_signal"] == "SIGTERM", f"the run ended before the test stopped it: {summary}"
     assert any(job == "ray" for job, _ in health), f"no Ray targets from the service-discovery file: {health}"
     assert all(state == "up" for (job, _), state in health.items() if job == "gp2e-learner"), health
     ray_node_up = [state for (job, _), state in health.items() if job == "ray"]

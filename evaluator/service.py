@@ -11,9 +11,7 @@ with an error that says so, instead of retrying forever.
 from __future__ import annotations
 
 import collections
-import json
 import logging
-import os
 import queue
 import threading
 import time
@@ -23,6 +21,7 @@ from typing import Any
 
 from actors.env_actor import ActorResources, make_eval_actor
 from common import metrics
+from common.jsonl import JsonlAppender
 from evaluator.stats import wilson_interval
 
 logger = logging.getLogger(__name__)
@@ -103,6 +102,7 @@ class Evaluator:
         self.env_config = env_config
         self.policy_spec = policy_spec
         self.history_path = Path(history_path) if history_path else None
+        self._history = JsonlAppender(self.history_path) if self.history_path else None
         self.resources = ActorResources(config.actor_num_cpus, config.actor_num_gpus,
                                         config.max_actor_restarts)
         self.actors: list[Any] = []
@@ -276,12 +276,9 @@ class Evaluator:
         self._finished.put(summary)
 
     def _append_history(self, summary: EvaluationSummary) -> None:
-        if self.history_path is None:
+        if self._history is None:
             return
-        with open(self.history_path, "a") as handle:
-            handle.write(json.dumps(summary.to_dict()) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        self._history.append(summary.to_dict())
 
 
 def summarise(job: _Pending) -> EvaluationSummary:

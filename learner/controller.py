@@ -37,15 +37,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from common.jsonl import JsonlAppender, read_jsonl
 from evaluator.stats import adjusted_standard_error
 
 logger = logging.getLogger(__name__)
@@ -162,26 +161,6 @@ def scaled(value: int, scale: float) -> int:
     return max(1, math.floor(value * scale + 0.5))
 
 
-def read_log(path: str | Path) -> list[dict[str, Any]]:
-    """The records of a decision log; a torn last line (a crash mid-write) is left out."""
-    return _read_log(Path(path))[0]
-
-
-def _read_log(path: Path) -> tuple[list[dict[str, Any]], int]:
-    """Records and the byte length of the committed part (every line up to its newline)."""
-    if not path.exists():
-        return [], 0
-    data = path.read_bytes()
-    committed = data.rfind(b"\n") + 1
-    records = []
-    for number, line in enumerate(data[:committed].splitlines(), start=1):
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: line {number} is not a JSON record ({exc})") from None
-    return records, committed
-
-
 class Controller:
     """Turns the sequence of evaluation results into continue / switch / stop decisions."""
 
@@ -199,7 +178,8 @@ class Controller:
             )
         self.config = config
         self._log_path = Path(log_path) if log_path is not None else None
-        if self._log_path is not None and _read_log(self._log_path)[0]:
+        self._log = JsonlAppender(self._log_path) if self._log_path is not None else None
+        if self._log_path is not None and read_jsonl(self._log_path):
             raise ValueError(f"{self._log_path} already holds decisions; use Controller.resume to continue")
         self._batch_size = batch_size
         self._updates_per_round = updates_per_round
@@ -225,14 +205,13 @@ class Controller:
         the learner already acted on stand even if the config changed between the runs.
         """
         log_path = Path(log_path)
-        records, committed = _read_log(log_path)
-        if log_path.exists() and log_path.stat().st_size != committed:
-            with open(log_path, "r+b") as log:
-                log.truncate(committed)
+        appender = JsonlAppender(log_path)
+        records = read_jsonl(log_path)
         controller = cls(config, batch_size, updates_per_round)
         if records:
             controller.load_state_dict({**records[-1]["state"], "history": records})
         controller._log_path = log_path
+        controller._log = appender
         return controller
 
     @property
@@ -506,11 +485,8 @@ class Controller:
             "numbers": numbers,
             "state": self._snapshot(),
         }
-        if self._log_path is not None:
-            with open(self._log_path, "a", encoding="utf-8") as log:
-                log.write(json.dumps(record) + "\n")
-                log.flush()
-                os.fsync(log.fileno())
+        if self._log is not None:
+            self._log.append(record)
         self._history.append(record)
         logger.info("controller: %s (%s)", decision.action, decision.reason)
 

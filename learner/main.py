@@ -26,6 +26,7 @@ from typing import Any
 from common.atomic import write_atomically
 from common.cli import USER_ERRORS, run_cli
 from common.config import ConfigError, apply_overrides, from_dict
+from common.jsonl import JsonlAppender, read_jsonl
 from learner.config import RunConfig, describe_keys, load_run_config
 
 logger = logging.getLogger("learner")
@@ -130,6 +131,7 @@ class Run:
         self.evaluator = Evaluator(config.eval, to_dict(config.env), policy_spec,
                                    history_path=run_dir / "eval.jsonl")
         self.state_path = run_dir / "state.json"
+        self.rounds_log = JsonlAppender(run_dir / "train.jsonl")
         self.state = self._load_state() if resume else {"version": 0, "submitted": [], "skipped_evals": 0}
         self._held: dict[int, Any] = {}
         self._loader_wait_exported = 0.0
@@ -169,16 +171,12 @@ class Run:
 
     def drop_rounds_after_checkpoint(self) -> None:
         """Rounds logged after the last checkpoint are trained again on resume: drop their records."""
-        from common.jsonl import read_jsonl
-
         path = self.run_dir / "train.jsonl"
         kept = [record for record in read_jsonl(path) if record["step"] <= self.trainer.step]
         write_atomically(path, "".join(json.dumps(record) + "\n" for record in kept))
 
     def resubmit_unfinished(self) -> None:
         """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones."""
-        from common.jsonl import read_jsonl
-
         finished = {record["version"]: record for record in read_jsonl(self.run_dir / "eval.jsonl")}
         observed = {record["result"]["version"] for record in self.controller.history}
         for version in sorted(self.state["submitted"]):
@@ -299,8 +297,7 @@ class Run:
         metrics.PENDING_EVALUATIONS.set(self.evaluator.outstanding())
 
     def append_round(self, stats) -> None:
-        with open(self.run_dir / "train.jsonl", "a") as handle:
-            handle.write(json.dumps(dataclasses.asdict(stats)) + "\n")
+        self.rounds_log.append(dataclasses.asdict(stats))
 
     def budget_reached(self) -> bool:
         """The current stage has used its steps (run.max_steps caps both stages together)."""

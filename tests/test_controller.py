@@ -7,7 +7,8 @@ import json
 import pytest
 
 from common.config import ConfigError, from_dict, load_config
-from learner.controller import Controller, ControllerConfig, Decision, EvalResult, read_log, scaled
+from common.jsonl import read_jsonl
+from learner.controller import Controller, ControllerConfig, Decision, EvalResult, scaled
 
 STEPS_PER_EVAL = 500
 
@@ -322,7 +323,7 @@ def test_state_with_an_unknown_format_is_refused():
 
 def test_decision_log_records_every_decision_with_reasons_and_numbers(tmp_path, monkeypatch):
     synced = []
-    monkeypatch.setattr("learner.controller.os.fsync", synced.append)
+    monkeypatch.setattr("common.jsonl.os.fsync", synced.append)
     log_path = tmp_path / "controller.jsonl"
     driver = make_driver(log_path=log_path, **CURVE_CONFIG)
     decisions = driver.feed(*CURVE)
@@ -339,7 +340,7 @@ def test_decision_log_records_every_decision_with_reasons_and_numbers(tmp_path, 
     switch = next(record for record in records if record["decision"]["action"] == "switch_to_stage_two")
     assert switch["decision"]["batch_size"] == 205
     assert switch["state"]["stage"] == 2
-    assert read_log(log_path) == driver.controller.history
+    assert read_jsonl(log_path) == driver.controller.history
 
 
 def test_resume_from_the_log_continues_the_same_history(tmp_path):
@@ -360,7 +361,7 @@ def test_resume_from_the_log_continues_the_same_history(tmp_path):
     after = second.feed(*CURVE[cut:])
 
     assert before + after == expected
-    records = read_log(log_path)
+    records = read_jsonl(log_path)
     assert len(records) == len(CURVE)
     assert [record["decision"]["action"] for record in records] == actions(expected)
     assert log_path.read_text().endswith("\n")
@@ -370,7 +371,7 @@ def test_resume_without_a_log_starts_fresh(tmp_path):
     controller = Controller.resume(ControllerConfig(), 256, 500, tmp_path / "controller.jsonl")
     assert controller.stage == 1 and controller.history == []
     controller.observe(EvalResult(version=1, step=500, stage=1, successes=3, episodes=10))
-    assert len(read_log(tmp_path / "controller.jsonl")) == 1
+    assert len(read_jsonl(tmp_path / "controller.jsonl")) == 1
 
 
 def test_fresh_controller_refuses_a_log_with_history(tmp_path):
@@ -386,7 +387,7 @@ def test_corrupt_line_inside_the_log_is_an_error(tmp_path):
     lines = log_path.read_text().splitlines()
     log_path.write_text("\n".join([lines[0], "not json", lines[1]]) + "\n")
     with pytest.raises(ValueError, match="line 2"):
-        read_log(log_path)
+        read_jsonl(log_path)
 
 
 def test_config_loads_through_the_project_loader():
@@ -514,7 +515,7 @@ def test_a_log_from_before_stopped_by_budget_reopens_by_its_stop_reason(tmp_path
     stopped = {"stage_one_max_steps": 3 * STEPS_PER_EVAL, "two_stage": False}
     log_path = tmp_path / "controller.jsonl"
     assert actions(make_driver(episodes=10, log_path=log_path, **stopped).feed(0, 0, 0))[-1] == "stop"
-    records = read_log(log_path)
+    records = read_jsonl(log_path)
     for record in records:
         del record["state"]["stopped_by_budget"]
     log_path.write_text("".join(json.dumps(record) + "\n" for record in records))

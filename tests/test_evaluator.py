@@ -33,6 +33,8 @@ def seeds_of(summary):
 def test_every_seed_once_per_version_and_history_written(ray_cluster, tmp_path):
     spec, weights = policy_spec_and_weights()
     config = EvalConfig(episodes=4, num_actors=2, max_episode_steps=3, seed_base=50)
+    # What a resumed run finds: an earlier session's record, then a line its kill cut short.
+    (tmp_path / "eval.jsonl").write_text(json.dumps({"version": 0, "episodes": 4}) + '\n{"version": 9, "epi')
     evaluator = Evaluator(config, ENV_CONFIG, spec, history_path=tmp_path / "eval.jsonl")
     try:
         evaluator.submit(version=1, step=10, stage=1, weights=weights)
@@ -46,7 +48,7 @@ def test_every_seed_once_per_version_and_history_written(ray_cluster, tmp_path):
         assert all(result["steps"] == 3 for result in summary.results)
         assert 0.0 <= summary.ci_low <= summary.success_rate <= summary.ci_high <= 1.0
     history = read_jsonl(tmp_path / "eval.jsonl")
-    assert sorted(record["version"] for record in history) == [1, 2]
+    assert sorted(record["version"] for record in history) == [0, 1, 2]
     assert json.loads((tmp_path / "eval.jsonl").read_text().splitlines()[0])["episodes"] == 4
 
 

@@ -126,7 +126,7 @@ class ConvertedEpisode:
         return int(self.actions.shape[0])
 
 
-class _StepRecorder:
+class StepRecorder:
     """Stands in for the target env inside ManiSkill2's conversion functions and records each step."""
 
     def __init__(self, env, first_obs: dict[str, np.ndarray]):
@@ -187,36 +187,14 @@ class ConversionWorker:
     def convert(self, episode: Episode) -> ConvertedEpisode:
         started = time.perf_counter()
         self._restore(self.env, episode)
-        first_obs = self.env.observe()
-        extra = self.env.last_raw_obs.get("extra", {})
-        state_layout = tuple(self.env.state_layout())
-        recorder = _StepRecorder(self.env, first_obs)
+        recorder = StepRecorder(self.env, self.env.observe())
         if self.twin is not None:
             self._restore(self.twin, episode)
         n_clipped = self._replay(recorder, episode.actions)
         success = bool(recorder.success and recorder.success[-1]) and not recorder.crashed
         reason = "" if success else _failure_reason(recorder, episode)
-        keep = success and recorder.observations  # an excluded episode's clouds are not sent back
-        obs = {key: np.stack([o[key] for o in recorder.observations]) for key in ("xyz", "rgb", "state")} \
-            if keep else {}
-        return ConvertedEpisode(
-            episode_id=episode.episode_id,
-            success=success,
-            reason=reason,
-            obs=obs,
-            actions=np.stack(recorder.actions) if recorder.actions else np.zeros((0, 0), np.float32),
-            step_success=np.asarray(recorder.success, dtype=bool),
-            n_clipped=n_clipped,
-            seconds=time.perf_counter() - started,
-            state_dim=int(first_obs["state"].shape[0]),
-            points_per_obs=int(first_obs["xyz"].shape[0]),
-            action_low=np.asarray(self.env.action_space.low, dtype=np.float32),
-            action_high=np.asarray(self.env.action_space.high, dtype=np.float32),
-            goal_cloud="target_points" in extra,
-            goal_points=self.plan.goal_points if "goal_pos" in extra else 0,
-            state_layout=state_layout,
-            action_layout=tuple(self.env.action_layout()),
-        )
+        return recorded_episode(self.env, recorder, episode.episode_id, success, reason, n_clipped,
+                                time.perf_counter() - started, self.plan.goal_points)
 
     @staticmethod
     def _warm_up(env) -> None:
@@ -238,7 +216,7 @@ class ConversionWorker:
         base.set_state(np.asarray(episode.initial_state))
         base.agent.controller.reset()
 
-    def _replay(self, recorder: _StepRecorder, actions: np.ndarray) -> int:
+    def _replay(self, recorder: StepRecorder, actions: np.ndarray) -> int:
         """Step the target env through the converted actions; returns how many steps were clipped."""
         plan = self.plan
         if plan.source_mode == plan.target_mode:
@@ -256,30 +234,69 @@ class ConversionWorker:
         convert(plan.target_mode, actions, _Twin(self.twin), recorder)
         return max(0, len(recorder.actions) - len(actions))
 
-    def _replay_joint_targets(self, recorder: _StepRecorder, actions: np.ndarray) -> int:
+    def _replay_joint_targets(self, recorder: StepRecorder, actions: np.ndarray) -> int:
         """ManiSkill2's from_pd_joint_pos for joint-space targets, minus the twin it does not read."""
-        from mani_skill2.trajectory import replay_trajectory
-
-        to_target_mode = {
-            "pd_joint_delta_pos": replay_trajectory.qpos_to_pd_joint_delta_pos,
-            "pd_joint_target_delta_pos": replay_trajectory.qpos_to_pd_joint_target_delta_pos,
-            "pd_joint_vel": replay_trajectory.qpos_to_pd_joint_vel,
-        }[self.plan.target_mode]
-        controller = recorder.agent.controller
-        n_clipped = 0
-        for source_action in actions:
-            parts = controller.to_action_dict(source_action)
-            for _ in range(MAX_TRIES_PER_STEP):
-                arm = to_target_mode(controller.controllers["arm"], parts["arm"])
-                clipped = bool(np.max(np.abs(arm)) > 1 + 1e-3)
-                recorder.step(controller.from_action_dict({**parts, "arm": np.clip(arm, -1, 1)}))
-                if not clipped:
-                    break
-                n_clipped += 1
-        return n_clipped
+        to_target_mode = joint_target_conversion(self.plan.target_mode)
+        return sum(step_to_joint_target(recorder, to_target_mode, action)[1] for action in actions)
 
 
-def _failure_reason(recorder: _StepRecorder, episode: Episode) -> str:
+def joint_target_conversion(target_mode: str) -> Callable:
+    """ManiSkill2's function that turns an absolute arm joint target into a ``target_mode`` arm action."""
+    from mani_skill2.trajectory import replay_trajectory
+
+    return {
+        "pd_joint_delta_pos": replay_trajectory.qpos_to_pd_joint_delta_pos,
+        "pd_joint_target_delta_pos": replay_trajectory.qpos_to_pd_joint_target_delta_pos,
+        "pd_joint_vel": replay_trajectory.qpos_to_pd_joint_vel,
+    }[target_mode]
+
+
+def step_to_joint_target(recorder: StepRecorder, to_target_mode: Callable, source_action: np.ndarray):
+    """Reach one ``pd_joint_pos`` action's joint target in the target mode: one step, or a second one
+    where the first had to be clipped (as ManiSkill2's from_pd_joint_pos). Returns the last step's
+    result and how many steps were clipped."""
+    controller = recorder.agent.controller
+    parts = controller.to_action_dict(source_action)
+    n_clipped = 0
+    for _ in range(MAX_TRIES_PER_STEP):
+        arm = to_target_mode(controller.controllers["arm"], parts["arm"])
+        clipped = bool(np.max(np.abs(arm)) > 1 + 1e-3)
+        result = recorder.step(controller.from_action_dict({**parts, "arm": np.clip(arm, -1, 1)}))
+        if not clipped:
+            break
+        n_clipped += 1
+    return result, n_clipped
+
+
+def recorded_episode(env, recorder: StepRecorder, episode_id: int, success: bool, reason: str,
+                     n_clipped: int, seconds: float, goal_points: int) -> ConvertedEpisode:
+    """What a worker sends back for one episode recorded in ``env``; only kept episodes carry clouds."""
+    extra = env.last_raw_obs.get("extra", {})
+    first_obs = recorder.observations[0] if recorder.observations else recorder.obs
+    keep = success and recorder.observations
+    obs = {key: np.stack([o[key] for o in recorder.observations]) for key in ("xyz", "rgb", "state")} \
+        if keep else {}
+    return ConvertedEpisode(
+        episode_id=episode_id,
+        success=success,
+        reason=reason,
+        obs=obs,
+        actions=np.stack(recorder.actions) if recorder.actions else np.zeros((0, 0), np.float32),
+        step_success=np.asarray(recorder.success, dtype=bool),
+        n_clipped=n_clipped,
+        seconds=seconds,
+        state_dim=int(first_obs["state"].shape[0]),
+        points_per_obs=int(first_obs["xyz"].shape[0]),
+        action_low=np.asarray(env.action_space.low, dtype=np.float32),
+        action_high=np.asarray(env.action_space.high, dtype=np.float32),
+        goal_cloud="target_points" in extra,
+        goal_points=goal_points if "goal_pos" in extra else 0,
+        state_layout=tuple(env.state_layout()),
+        action_layout=tuple(env.action_layout()),
+    )
+
+
+def _failure_reason(recorder: StepRecorder, episode: Episode) -> str:
     if recorder.crashed:
         return "the simulation crashed during the converted replay"
     steps = np.flatnonzero(recorder.success)
@@ -373,13 +390,14 @@ def convert(
         )
         EnvConfig(task=plan.task, sim_device=sim_device, obs_frame=obs_frame)
         source = source_name(demos.h5_path)
-        writer = _resume_writer(out_dir, plan, source, transitions_per_shard)
+        writer = resume_writer(out_dir, plan, source, transitions_per_shard)
         finished = writer.finished_episode_ids() if writer is not None else set()
         todo = sorted(e for e in demos.episode_ids if e not in finished)
         summary = ConversionSummary(out_dir, n_episodes=len(demos), n_skipped=len(demos) - len(todo))
         if todo:
-            _run(demos, plan, source, todo, writer, workers, address, transitions_per_shard, progress,
-                 on_start, summary)
+            write_episodes(ConversionWorker, (plan,), "convert", todo, demos.episode, plan, source, writer,
+                           summary, workers=workers, address=address,
+                           transitions_per_shard=transitions_per_shard, progress=progress, on_start=on_start)
         elif writer is not None:
             writer.close()  # nothing left: the manifest is marked complete (a run may have died at the end)
     finally:
@@ -388,7 +406,7 @@ def convert(
     return summary
 
 
-def _resume_writer(
+def resume_writer(
     out_dir: Path, plan: ConversionPlan, source: str, transitions_per_shard: int
 ) -> DatasetWriter | None:
     """The writer of an earlier, possibly interrupted run in ``out_dir``, or None for a fresh folder.
@@ -417,8 +435,17 @@ def _resume_writer(
     return DatasetWriter(out_dir, meta, transitions_per_shard=transitions_per_shard)
 
 
-def _run(demos, plan, source, todo, writer, workers, address, transitions_per_shard, progress, on_start,
-         summary: ConversionSummary) -> None:
+def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: list[int],
+                   payload: Callable[[int], Any] | None, plan: ConversionPlan, source: str,
+                   writer: DatasetWriter | None, summary: ConversionSummary, *, workers: int,
+                   address: str | None, transitions_per_shard: int, progress: bool,
+                   on_start: Callable[[int, int], None] | None) -> None:
+    """Run ``method`` of ``worker_type`` actors on the episode ids ``todo`` and write what comes back.
+
+    ``payload(episode_id)`` is what the method receives (the id itself without one). Episodes are
+    written in id order, whatever order the workers finish in, so an interrupted run resumes to the same
+    bytes.
+    """
     import ray
     from tqdm import tqdm
 
@@ -426,9 +453,9 @@ def _run(demos, plan, source, todo, writer, workers, address, transitions_per_sh
     # Workers are the unit of parallelism: one software-rendering thread each (lavapipe would start one
     # per core in every worker; one thread gave 1.45x the throughput per worker on a loaded 2-core box).
     threads = {"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
-    worker_class = ray.remote(num_cpus=1, runtime_env={"env_vars": threads})(ConversionWorker)
-    dispatcher = EpisodeDispatcher(lambda: worker_class.remote(plan), n_workers=min(workers, len(todo)),
-                                   method="convert")
+    worker_class = ray.remote(num_cpus=1, runtime_env={"env_vars": threads})(worker_type)
+    dispatcher = EpisodeDispatcher(lambda: worker_class.remote(*worker_args),
+                                   n_workers=min(workers, len(todo)), method=method)
     out_dir = summary.out_dir
     waiting: dict[int, ConvertedEpisode] = {}
     order = iter(todo)
@@ -468,7 +495,7 @@ def _run(demos, plan, source, todo, writer, workers, address, transitions_per_sh
         bar.update()
 
     try:
-        report = dispatcher.run(todo, on_result, on_start=on_start, payload=demos.episode)
+        report = dispatcher.run(todo, on_result, on_start=on_start, payload=payload)
     finally:
         bar.close()
         dispatcher.shutdown()
@@ -533,13 +560,13 @@ def main(argv: list[str] | None = None) -> int:
     except WorkItemError as exc:
         print(f"error: replay of episode {exc}; nothing recorded for it, rerun to resume", file=sys.stderr)
         return 1
-    _print_summary(summary)
+    print_summary(summary)
     return 1 if summary.lost_episodes else 0
 
 
-def _print_summary(summary: ConversionSummary) -> None:
+def print_summary(summary: ConversionSummary, done: str = "converted") -> None:
     print(
-        f"converted {summary.n_converted} episodes ({summary.n_transitions} transitions, "
+        f"{done} {summary.n_converted} episodes ({summary.n_transitions} transitions, "
         f"{summary.transitions_per_second:.1f}/s), excluded {summary.n_excluded}, skipped "
         f"{summary.n_skipped} finished earlier, of {summary.n_episodes}; clipped steps "
         f"{summary.n_clipped_steps}; worker restarts {summary.worker_restarts}; "

@@ -1,0 +1,223 @@
+"""``python -m actors.record``: scripted-expert episodes recorded straight into training shards.
+
+``actors.generate`` + ``actors.convert`` simulate every demo twice: once without observations in the
+experts' ``pd_joint_pos``, then again in the training control mode while rendering the clouds. Here each
+worker hosts the training env with point-cloud observations and runs the expert in it: every joint
+target the expert plans becomes a training-mode action on the spot, exactly as the converter would turn
+the recorded target (one step, or two where the first is clipped), and the cloud before each step is
+kept. One simulation per episode, the same transitions (``tests/test_record.py`` compares them).
+
+Episode ids are the reset seeds. An episode whose expert fails is excluded, with the reason, in the
+manifest, as the converter excludes a failed replay. There is no ``trajectory.h5``: use
+``actors.generate`` where the official demo format is wanted, e.g. for other control modes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from actors.convert import (
+    DEFAULT_CONTROL_MODE,
+    JOINT_TARGET_MODES,
+    ConversionPlan,
+    ConversionSummary,
+    ConvertedEpisode,
+    StepRecorder,
+    joint_target_conversion,
+    print_summary,
+    recorded_episode,
+    resume_writer,
+    step_to_joint_target,
+    write_episodes,
+)
+from actors.experts import EXPERT_TASKS, make_expert
+from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, run_episode
+from actors.ray_work import WorkItemError
+from common.cli import run_cli
+from common.config import ConfigError
+from common.envs import EnvConfig, EnvError, make_env
+
+
+class JointTargetEnv(gym.Wrapper):
+    """The training-mode env as the expert sees it: it takes ``pd_joint_pos`` targets, and records every
+    training-mode step they become."""
+
+    def __init__(self, env, target_mode: str):
+        super().__init__(env)
+        self.to_target_mode = joint_target_conversion(target_mode)
+        self.recorder: StepRecorder | None = None
+        self.n_clipped = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        _, info = self.env.reset(seed=seed, options=options)
+        # Rendered again as the converter does after restoring a demo's initial state: both paths then
+        # draw the same point subsets, so a seed gives the same shards whichever path recorded it.
+        obs = self.env.observe()
+        self.recorder = StepRecorder(self.env, obs)
+        self.n_clipped = 0
+        return obs, info
+
+    def step(self, action):
+        (obs, reward, terminated, truncated, info), n_clipped = step_to_joint_target(
+            self.recorder, self.to_target_mode, np.asarray(action, dtype=np.float32)
+        )
+        self.n_clipped += n_clipped
+        return obs, reward, terminated, truncated, {**info, "crashed": self.recorder.crashed}
+
+
+class RecordingWorker:
+    """Hosts one training env and the task's expert; ``record(seed)`` runs one episode (a Ray actor)."""
+
+    def __init__(self, plan: ConversionPlan, max_steps: int | None, success_hold: int):
+        self.plan = plan
+        self.max_steps = max_steps
+        self.success_hold = success_hold
+        self.env = None
+
+    def start(self) -> tuple[int, str | None]:
+        plan = self.plan
+        try:
+            env = make_env(EnvConfig(
+                task=plan.task, control_mode=plan.target_mode, sim_device=plan.sim_device,
+                n_points=plan.n_points, obs_frame=plan.obs_frame, goal_points=plan.goal_points,
+            ))
+        except EnvError as exc:
+            return os.getpid(), str(exc)
+        self.env = JointTargetEnv(env, plan.target_mode)
+        self.expert = make_expert(plan.task)
+        return os.getpid(), None
+
+    def record(self, seed: int) -> ConvertedEpisode:
+        started = time.perf_counter()
+        outcome = run_episode(self.env, self.expert, seed, self.max_steps, self.success_hold)
+        recorder = self.env.recorder
+        success = outcome.success and not recorder.crashed
+        reason = outcome.reason or ("the simulation crashed" if recorder.crashed else "")
+        return recorded_episode(self.env.env, recorder, seed, success, reason, self.env.n_clipped,
+                                time.perf_counter() - started, self.plan.goal_points)
+
+
+def record_source(task: str, max_steps: int | None, success_hold: int) -> str:
+    """Names where the episodes came from, for the split and the resume check (ids are the seeds)."""
+    limit = "the task's time limit" if max_steps is None else f"max {max_steps} steps"
+    return f"actors.record:{task} expert, success held {success_hold} steps, {limit}"
+
+
+def record(
+    task: str,
+    out_dir: str | Path,
+    episodes: int,
+    seed: int = 0,
+    workers: int = 2,
+    n_points: int = 1200,
+    obs_frame: str = "ee",
+    goal_points: int = 0,
+    control_mode: str = DEFAULT_CONTROL_MODE,
+    sim_device: str = "auto",
+    max_steps: int | None = None,
+    success_hold: int = SUCCESS_HOLD_STEPS,
+    address: str | None = None,
+    transitions_per_shard: int = 4096,
+    progress: bool = True,
+) -> ConversionSummary:
+    """Record expert episodes with seeds ``seed .. seed + episodes - 1`` into shards in ``out_dir``.
+
+    Raises ConfigError / ShardError / EnvError for bad input, before writing anything. A rerun with the
+    same arguments skips the seeds already recorded.
+    """
+    started = time.perf_counter()
+    for name, value, least in (("episodes", episodes, 1), ("workers", workers, 1), ("n-points", n_points, 1),
+                               ("success-hold", success_hold, 1), ("seed", seed, 0),
+                               ("goal-points", goal_points, 0)):
+        if value < least:
+            raise ConfigError(f"--{name} must be at least {least}, got {value}")
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {max_steps}")
+    if task not in EXPERT_TASKS:
+        raise ConfigError(f"--task {task}: no scripted expert; experts exist for {', '.join(EXPERT_TASKS)}")
+    if control_mode not in JOINT_TARGET_MODES:
+        raise ConfigError(f"--control-mode {control_mode}: the experts' {SOURCE_CONTROL_MODE} targets record "
+                          f"directly only into {', '.join(JOINT_TARGET_MODES)}; use actors.generate and "
+                          "actors.convert for other modes")
+    EnvConfig(task=task, sim_device=sim_device, obs_frame=obs_frame)
+    plan = ConversionPlan(task=task, source_mode=SOURCE_CONTROL_MODE, target_mode=control_mode,
+                          sim_device=sim_device, n_points=n_points, obs_frame=obs_frame,
+                          goal_points=goal_points)
+    out_dir = Path(out_dir)
+    source = record_source(task, max_steps, success_hold)
+    writer = resume_writer(out_dir, plan, source, transitions_per_shard)
+    finished = writer.finished_episode_ids() if writer is not None else set()
+    seeds = range(seed, seed + episodes)
+    todo = [s for s in seeds if s not in finished]
+    summary = ConversionSummary(out_dir, n_episodes=episodes, n_skipped=episodes - len(todo))
+    if todo:
+        write_episodes(RecordingWorker, (plan, max_steps, success_hold), "record", todo, None, plan, source,
+                       writer, summary, workers=workers, address=address,
+                       transitions_per_shard=transitions_per_shard, progress=progress, on_start=None)
+    elif writer is not None:
+        writer.close()
+    summary.wall_seconds = time.perf_counter() - started
+    return summary
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m actors.record",
+        description="Run a scripted expert on parallel Ray workers in the training control mode and record "
+        "its episodes, with processed point clouds, straight into msgpack shards: one simulation per "
+        "episode instead of actors.generate + actors.convert. Episodes whose expert fails are excluded and "
+        "listed in the manifest. Rerun the same command to resume.",
+        epilog="Ray: joins --address or $RAY_ADDRESS if given, else starts a local Ray (token auth on). "
+        "Then train: python -m learner.main --set data.shards=OUT",
+    )
+    parser.add_argument("--task", required=True, help=f"a task with an expert: {', '.join(EXPERT_TASKS)}")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="first episode's seed; episode k uses seed+k")
+    parser.add_argument("--out", required=True, help="output folder for the shards and manifest.json")
+    parser.add_argument("--workers", type=int, default=2, help="parallel workers, one simulator each")
+    parser.add_argument("--n-points", type=int, default=1200, help="points stored per cloud (default 1200)")
+    parser.add_argument("--goal-points", type=int, default=0,
+                        help="points marking the goal position on tasks with a goal_pos (PickCube-v0)")
+    parser.add_argument("--frame", default="ee", choices=["ee", "base", "world"],
+                        help="observation frame of the clouds (default ee)")
+    parser.add_argument("--control-mode", default=DEFAULT_CONTROL_MODE, choices=JOINT_TARGET_MODES,
+                        help=f"training control mode (default {DEFAULT_CONTROL_MODE})")
+    parser.add_argument("--sim-device", default="auto", choices=["auto", "cpu", "cuda"],
+                        help="simulator device (default auto: cuda if usable, else the CPU path)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="cut episodes after this many expert steps (default: the task's time limit)")
+    parser.add_argument("--success-hold", type=int, default=SUCCESS_HOLD_STEPS,
+                        help="end an episode once success has held this many steps "
+                        f"(default {SUCCESS_HOLD_STEPS})")
+    parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        summary = record(
+            args.task, args.out, args.episodes, seed=args.seed, workers=args.workers, n_points=args.n_points,
+            obs_frame=args.frame, goal_points=args.goal_points, control_mode=args.control_mode,
+            sim_device=args.sim_device, max_steps=args.max_steps, success_hold=args.success_hold,
+            address=args.address,
+        )
+    except WorkItemError as exc:
+        print(f"error: recording of seed {exc}; nothing kept for it, rerun to resume", file=sys.stderr)
+        return 1
+    print_summary(summary, done="recorded")
+    if summary.n_converted == 0 and summary.n_skipped == 0:
+        print(f"error: the expert succeeded in none of the {summary.n_episodes} episodes", file=sys.stderr)
+        return 1
+    return 1 if summary.lost_episodes else 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

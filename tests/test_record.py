@@ -1,0 +1,112 @@
+"""``actors.record`` on the real simulator and a real Ray cluster: expert episodes straight into shards,
+the same transitions as ``actors.generate`` followed by ``actors.convert``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_convert import generate_demos
+
+from actors import record as record_cli
+from actors.convert import convert
+from actors.record import record
+from common.cli import run_cli
+from common.data.loader import LoaderConfig, ShardBatchSource
+from common.data.shards import MANIFEST_NAME, open_dataset
+
+SEEDS = (20, 21)
+SETTINGS = {"n_points": 256, "goal_points": 50, "sim_device": "cpu"}
+
+
+def record_pick(out: Path, episodes: int, seed: int, **kwargs):
+    settings = {**SETTINGS, **kwargs}
+    return record("PickCube-v0", out, episodes, seed=seed, workers=2, progress=False, **settings)
+
+
+@pytest.fixture(scope="module")
+def recorded(ray_cluster, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("recorded") / "shards"
+    summary = record_pick(out, len(SEEDS), SEEDS[0])
+    assert (summary.n_converted, summary.n_excluded, summary.worker_restarts) == (2, 0, 0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def converted(ray_cluster, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("generated")
+    demos = generate_demos(root / "demos", "PickCube-v0", len(SEEDS), SEEDS[0])
+    summary = convert(demos, root / "shards", workers=2, task="PickCube-v0", progress=False, **SETTINGS)
+    assert summary.n_converted == 2
+    return root / "shards"
+
+
+def test_direct_recording_gives_the_transitions_of_generate_then_convert(recorded: Path,
+                                                                        converted: Path) -> None:
+    direct, reference = open_dataset(recorded), open_dataset(converted)
+    assert direct.episode_ids == list(SEEDS)  # ids are the reset seeds
+    theirs_meta = reference.meta.to_dict()
+    differing = {key for key, value in direct.meta.to_dict().items() if theirs_meta[key] != value}
+    assert differing == {"source"} and direct.meta.source.startswith("actors.record:PickCube-v0 expert")
+    for mine, theirs in zip(direct.episodes(), reference.episodes(), strict=True):
+        assert mine.n_transitions == theirs.n_transitions and mine.success[-1] and theirs.success[-1]
+        # The same joint targets become the same delta actions; contact physics amplifies float rounding
+        # later in an episode, so the match is tight, not bitwise.
+        np.testing.assert_allclose(mine.action, theirs.action, atol=1e-3)
+        np.testing.assert_allclose(mine.state[:, :7], theirs.state[:, :7], atol=1e-2)
+        # Before the grasp the clouds are the same points (both paths draw the same subsets per seed), up
+        # to a float16 rounding step in the shards.
+        np.testing.assert_allclose(mine.xyz[:20].astype(np.float32), theirs.xyz[:20].astype(np.float32),
+                                   atol=1e-3)
+        np.testing.assert_array_equal(mine.rgb[:20], theirs.rgb[:20])
+
+
+def test_recorded_shards_train(recorded: Path) -> None:
+    config = LoaderConfig(val_fraction=0.5, prefetch=False)
+    with ShardBatchSource([recorded], seed=0, config=config) as source:
+        batch = source.train_batch(8, step=0)
+    assert batch["xyz"].shape == (8, 256 + 50, 3) and batch["action"].shape == (8, 8)
+    assert (batch["rgb"][:, -50:] == -1).all()  # the goal points
+
+
+def test_rerun_skips_recorded_seeds(recorded: Path) -> None:
+    before = (recorded / MANIFEST_NAME).read_bytes()
+    summary = record_pick(recorded, len(SEEDS), SEEDS[0])
+    assert (summary.n_skipped, summary.n_converted) == (2, 0)
+    assert (recorded / MANIFEST_NAME).read_bytes() == before
+
+
+def test_failed_expert_episode_is_excluded_with_its_reason(ray_cluster, tmp_path: Path) -> None:
+    summary = record_pick(tmp_path / "shards", 1, 30, max_steps=8)
+    assert (summary.n_converted, summary.n_excluded) == (0, 1)
+    manifest = json.loads((tmp_path / "shards" / MANIFEST_NAME).read_text())
+    [excluded] = manifest["excluded_episodes"]
+    assert excluded["episode_id"] == 30 and "no success within 8 steps" in excluded["reason"]
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--task", "Hang-v0"], "no scripted expert"),
+    (["--task", "PickCube-v0", "--control-mode", "pd_ee_delta_pose"], "invalid choice"),
+    (["--task", "PickCube-v0", "--episodes", "0"], "--episodes must be at least 1"),
+    (["--task", "PickCube-v0", "--frame", "camera"], "invalid choice"),
+])
+def test_bad_arguments_are_refused_and_write_nothing(extra, message, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    try:
+        code = run_cli(record_cli.main, ["--out", str(out), *extra])
+    except SystemExit as exc:  # argparse's own refusals
+        code = exc.code
+    assert code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_help_explains_the_command(capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        record_cli.main(["--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for phrase in ("--task", "--episodes", "--seed", "--out", "--n-points", "--goal-points", "--control-mode",
+                   "actors.generate", "resume", "RAY_ADDRESS"):
+        assert phrase in text

@@ -50,6 +50,13 @@ class EvalConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.max_actor_restarts < 0:
             raise ValueError(f"max_actor_restarts must be >= 0, got {self.max_actor_restarts}")
+        if self.actor_num_cpus < 0 or self.actor_num_gpus < 0:
+            raise ValueError(f"actor_num_cpus and actor_num_gpus must be >= 0, got {self.actor_num_cpus}, "
+                             f"{self.actor_num_gpus}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be at least 1 (or unset), got {self.max_episode_steps}")
+        if self.seed_base < 0:
+            raise ValueError(f"seed_base must be >= 0, got {self.seed_base}")
 
     def seeds(self) -> list[int]:
         return [self.seed_base + index for index in range(self.episodes)]

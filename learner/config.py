@@ -37,6 +37,9 @@ class RunSection:
             raise ValueError(f"max_steps must be at least 1, got {self.max_steps}")
         if self.max_pending_evals < 1:
             raise ValueError(f"max_pending_evals must be at least 1, got {self.max_pending_evals}")
+        if self.seed < 0 or self.torch_threads < 0:
+            raise ValueError(f"seed and torch_threads must be >= 0 (0 threads: torch's default), got "
+                             f"{self.seed}, {self.torch_threads}")
 
 
 @dataclass
@@ -65,6 +68,10 @@ class DataSection:
             raise ValueError(f"xyz_jitter must be in [0, 0.1) m, got {self.xyz_jitter}")
         if self.generate_episodes < 0 or self.workers < 1:
             raise ValueError("generate_episodes must be >= 0 and workers >= 1")
+        if self.split_seed < 0:
+            raise ValueError(f"split_seed must be >= 0, got {self.split_seed}")
+        if self.max_resident_transitions < 1:
+            raise ValueError(f"max_resident_transitions must be >= 1, got {self.max_resident_transitions}")
 
 
 @dataclass
@@ -82,6 +89,12 @@ class MetricsSection:
     enabled: bool = True
     host: str = "127.0.0.1"
     port: int = 9400
+
+    def __post_init__(self):
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be in 0..65535, got {self.port}")
+        if not self.host:
+            raise ValueError("host must not be empty (127.0.0.1 keeps the endpoint on this machine)")
 
 
 def _quickstart_env() -> EnvConfig:

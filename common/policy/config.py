@@ -38,6 +38,8 @@ class GP2EConfig:
     query_chunk: int = 256
 
     def __post_init__(self) -> None:
+        if not self.fourier_init_scale > 0:
+            raise ValueError(f"fourier_init_scale must be > 0, got {self.fourier_init_scale}")
         if not self.position_bias_init_std >= 0 or not self.position_bias_lr_scale > 0:
             raise ValueError("position_bias_init_std must be >= 0 and position_bias_lr_scale > 0, got "
                              f"{self.position_bias_init_std}, {self.position_bias_lr_scale}")

@@ -1,0 +1,36 @@
+"""Bad run-config values are refused when the config loads, naming the key, before anything is made.
+
+Each value here was accepted before and then crashed the run later (a traceback at the stage switch,
+at torch.set_num_threads, at the metrics server) or silently did something else.
+"""
+
+import pytest
+
+from common.config import ConfigError
+from learner.config import load_run_config
+
+
+@pytest.mark.parametrize("override, key", [
+    ("controller.batch_scale=nan", "controller.batch_scale"),
+    ("controller.noise_z=inf", "controller.noise_z"),
+    ("trainer.lr=nan", "trainer.lr"),
+    ("policy.gp2e.fourier_init_scale=-1", "fourier_init_scale"),
+    ("eval.actor_num_cpus=-1", "actor_num_cpus"),
+    ("eval.actor_num_gpus=nan", "eval.actor_num_gpus"),
+    ("eval.max_episode_steps=0", "max_episode_steps"),
+    ("eval.seed_base=-1", "seed_base"),
+    ("metrics.port=70000", "port"),
+    ("metrics.host=''", "host"),
+    ("data.max_resident_transitions=0", "max_resident_transitions"),
+    ("data.split_seed=-1", "split_seed"),
+    ("run.torch_threads=-1", "torch_threads"),
+    ("run.seed=-1", "seed"),
+])
+def test_bad_value_is_refused_naming_the_key(override, key):
+    with pytest.raises(ConfigError, match=key):
+        load_run_config([], [override])
+
+
+def test_the_defaults_and_the_edges_still_load():
+    config = load_run_config([], ["metrics.port=0", "eval.actor_num_gpus=0.5", "run.torch_threads=0"])
+    assert config.metrics.port == 0 and config.eval.actor_num_gpus == 0.5

@@ -174,8 +174,10 @@ def merge_parts(parts: PartStore, seeds: Sequence[int], out_dir: Path) -> int:
         h5_temp.unlink()
         return 0
     json_temp.write_text(json.dumps({**document, "episodes": episodes}, indent=2))
-    os.replace(h5_temp, h5_path)
+    # The json first: trajectory.h5 is what marks the folder finished, so a crash between the two
+    # renames leaves the parts and a rerun merges them again.
     os.replace(json_temp, json_path)
+    os.replace(h5_temp, h5_path)
     return len(episodes)
 
 
@@ -204,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     outcomes = [parts.outcome(seed) for seed in seeds]
     n_kept = merge_parts(parts, seeds, out_dir)
     summary = _summary(args, outcomes, n_kept, report, time.perf_counter() - started)
-    (out_dir / REPORT_FILE).write_text(json.dumps(summary, indent=1))
+    write_atomically(out_dir / REPORT_FILE, json.dumps(summary, indent=1))
     parts.remove()
     succeeded = summary["n_success"]
     print(f"{args.task}: expert success {succeeded}/{len(seeds)} ({summary['success_rate']:.0%}), "

@@ -132,3 +132,29 @@ def test_help_explains_the_command(capsys) -> None:
     for phrase in ("--task", "--episodes", "--workers", "--out", "--seed", "--sim-device", "RAY_ADDRESS",
                    "pd_joint_pos", "actors.convert"):
         assert phrase in text
+
+
+def test_crash_between_the_final_renames_is_finished_by_a_rerun(ray_cluster, tmp_path: Path, capsys,
+                                                                monkeypatch) -> None:
+    out = tmp_path / "demos"
+    argv = ["--task", "PickCube-v0", "--episodes", "1", "--workers", "1", "--out", str(out), "--seed", "10",
+            "--sim-device", "cpu"]
+    real_replace, calls = generate.os.replace, []
+
+    def crash_on_the_second_final_rename(source, target):
+        if Path(target).name in ("trajectory.h5", "trajectory.json"):
+            calls.append(target)
+            if len(calls) == 2:
+                raise KeyboardInterrupt  # the process dies between the merge's two renames
+        real_replace(source, target)
+
+    monkeypatch.setattr(generate.os, "replace", crash_on_the_second_final_rename)
+    with pytest.raises(KeyboardInterrupt):
+        generate.main(argv)
+    monkeypatch.setattr(generate.os, "replace", real_replace)
+    assert len(calls) == 2 and (out / generate.PARTS_DIR).is_dir()
+    code, out_text, _ = run_generate(capsys, *argv)
+    assert code == 0 and "kept 1" in out_text
+    with h5py.File(out / "trajectory.h5", "r") as h5:
+        assert list(h5) == ["traj_0"]
+    assert json.loads((out / "trajectory.json").read_text())["episodes"][0]["episode_id"] == 0

@@ -237,9 +237,12 @@ class Evaluator:
                 try:
                     result = self._ray.get(call)
                 except self._ray.exceptions.RayActorError as exc:
-                    # The first failure after a success is a death; failures while Ray restarts the
-                    # actor (ActorUnavailableError) only put the episode back in the queue.
-                    if self._alive[slot]:
+                    # ActorDiedError is always a death, also of a restarted actor that never finished an
+                    # episode (an actor past Ray's restarts fails every call with it, and the limit is what
+                    # ends the run). ActorUnavailableError comes both for a death and while Ray restarts
+                    # the actor: the first one after a success is the death, later ones only wait.
+                    died = not isinstance(exc, self._ray.exceptions.ActorUnavailableError)
+                    if died or self._alive[slot]:
                         self._alive[slot] = False
                         self._record_death(slot, version, seed, exc)
                     else:

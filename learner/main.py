@@ -141,6 +141,27 @@ class Run:
         self.stop_signal: str | None = None
         self.earlier_timing: dict[str, float] = self.state.get("timing", {})
         self.state["sessions"] = self.state.get("sessions", 0) + 1
+        if resume:
+            self.finish_interrupted_switch()
+
+    def finish_interrupted_switch(self) -> None:
+        """Redo a switch to stage two that the controller logged but the run did not live to carry out.
+
+        The decision is logged before the learner acts on it, so a kill in between leaves a log in stage
+        two and ``latest.pt`` in stage one; the log is the record of what was decided.
+        """
+        from learner.controller import Decision
+
+        if self.controller.stage != 2 or self.trainer.stage != 1:
+            return
+        record = next(r for r in reversed(self.controller.history)
+                      if r["decision"]["action"] == "switch_to_stage_two")
+        decision = Decision(**record["decision"])
+        if not self.version_path(decision.reload_version).is_file():
+            raise ConfigError(f"--resume {self.run_dir}: the controller switched to stage two from version "
+                              f"{decision.reload_version}, whose checkpoint is gone; the run cannot continue")
+        logger.warning("the run stopped between the switch decision and stage two; switching now")
+        self.switch_to_stage_two(decision)
 
     def request_stop(self, signum: int, _frame) -> None:
         """First Ctrl-C / SIGTERM: stop after the current round; a second one interrupts at once."""

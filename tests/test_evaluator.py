@@ -4,6 +4,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -86,6 +87,44 @@ def test_an_actor_that_keeps_dying_fails_the_evaluation_clearly(ray_cluster):
             evaluator.wait(timeout=300)
     finally:
         evaluator.close()
+
+
+def eval_worker_pids() -> set[int]:
+    """Processes that host an EvalWorker now (Ray names them after the actor class)."""
+    pids = set()
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and (entry / "cmdline").read_bytes().startswith(b"ray::EvalWorker"):
+                pids.add(int(entry.name))
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.slow
+def test_a_restarted_actor_that_dies_before_its_first_episode_is_counted(ray_cluster):
+    """Killed once mid-episode, then again as soon as its replacement appears: two deaths, over the limit
+    of one, fail the evaluation with the count (the second death went uncounted and the run hung)."""
+    spec, weights = policy_spec_and_weights()
+    config = EvalConfig(episodes=4, num_actors=1, max_episode_steps=25, max_actor_restarts=1)
+    earlier = eval_worker_pids()  # actors of earlier tests that may still be exiting
+    evaluator = Evaluator(config, ENV_CONFIG, spec)
+    try:
+        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        first = ray_cluster.get(evaluator.actors[0].pid.remote())
+        time.sleep(1.0)
+        os.kill(first, signal.SIGKILL)
+        deadline = time.monotonic() + 300
+        while not (replacements := eval_worker_pids() - earlier - {first}) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert replacements, "Ray did not restart the killed env actor"
+        for pid in replacements:
+            os.kill(pid, signal.SIGKILL)
+        with pytest.raises(EvaluatorError, match="died 2 times"):
+            evaluator.wait(timeout=300)
+    finally:
+        evaluator.close()
+    assert evaluator.total_deaths == 2
 
 
 @pytest.mark.slow

@@ -197,3 +197,42 @@ def test_damaged_shard_is_refused_before_the_run_dir_is_made(canary_shards, tmp_
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
     assert len(message.splitlines()) == 1 and str(victim) in message and "sha256" in message
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_resume_finishes_a_switch_that_a_kill_interrupted(ray_cluster, canary_shards, tmp_path):
+    """The controller logged a switch to stage two, then the driver died before acting on it: the resumed
+    run is in stage two, from the decision's weights, instead of training on in stage one."""
+    from learner.config import load_run_config
+    from learner.controller import EvalResult
+    from learner.main import Run
+
+    config = load_run_config([], [f"data.shards={canary_shards}", "eval.num_actors=1", "env.sim_device=cpu",
+                                  "controller.force_switch_at_eval=1", "run.torch_threads=1",
+                                  "trainer.batch_size=16", "trainer.updates_per_round=2"])
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    run = Run(config, run_dir, resume=False)
+    try:
+        run.trainer.train_round()
+        run.trainer.save(run.version_path(1))
+        run.state["submitted"] = [1]
+        decision = run.controller.observe(EvalResult(version=1, step=run.trainer.step, stage=1, successes=1,
+                                                     episodes=3))
+        assert decision.action == "switch_to_stage_two" and decision.reload_version == 1
+        run.trainer.train_round()  # what the killed driver did: stage one went on, and latest.pt with it
+        run.trainer.save(run.checkpoints / "latest.pt")
+        run._save_state()
+    finally:
+        run.close()
+
+    resumed = Run(config, run_dir, resume=True)
+    try:
+        assert resumed.trainer.stage == 2 and resumed.trainer.batch_size == decision.batch_size
+        assert resumed.trainer.step == 4  # the run's step stands; only the weights go back
+        reloaded = torch.load(run.version_path(1), weights_only=True)["model"]
+        for name, value in resumed.trainer.policy.state_dict().items():
+            assert torch.equal(value, reloaded[name]), name
+        assert torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)["stage"] == 2
+    finally:
+        resumed.close()

@@ -74,8 +74,7 @@ def test_rigid_layout_env_states(tmp_path: Path) -> None:
 
 def test_reads_what_maniskill2_record_episode_writes(tmp_path: Path) -> None:
     """A toy env under ManiSkill2's own RecordEpisode: the reader must agree with the real recorder."""
-    pytest.importorskip("mani_skill2")
-    gym = pytest.importorskip("gymnasium")
+    import gymnasium as gym
     from mani_skill2.utils.wrappers import RecordEpisode
 
     class ToyEnv(gym.Env):

@@ -304,6 +304,5 @@ def test_dashboards_and_provisioning_agree():
 
 
 def test_committed_dashboards_are_what_the_generator_builds(tmp_path):
-    pytest.importorskip("grafana_foundation_sdk", reason="grafana-foundation-sdk builds the dashboards")
     builder = load_file_module(DEPLOY / "grafana" / "build_dashboards.py")
     assert builder.main(["--check"]) == 0, "run deploy/grafana/build_dashboards.py and commit the JSON"

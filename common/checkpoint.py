@@ -16,8 +16,8 @@ were trained on the raw state with qvel, so they get an identity encoder and a c
 
 from __future__ import annotations
 
+import io
 import logging
-import os
 import random
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.atomic import write_atomically
 from common.config import from_dict
 from common.policy import Policy, PolicyConfig, build_policy
 
@@ -34,19 +35,13 @@ logger = logging.getLogger(__name__)
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
-    """Write ``payload`` to ``path`` through a temporary file and ``os.replace``: a reader (or a crash)
-    sees either the previous file or the complete new one, never a torn write."""
+    """Write ``payload`` to ``path`` atomically: a reader (or a crash) sees either the previous file or
+    the complete new one, never a torn write."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(temporary, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    write_atomically(path, buffer.getvalue())
     return path
 
 

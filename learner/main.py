@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.atomic import write_atomically
+from common.atomic import sweep_temp_files, write_atomically
 from common.cli import USER_ERRORS, run_cli
 from common.config import ConfigError, apply_overrides, from_dict
 from common.jsonl import JsonlAppender, read_jsonl
@@ -106,6 +106,9 @@ class Run:
         self.run_dir = run_dir
         self.checkpoints = run_dir / "checkpoints"
         self.checkpoints.mkdir(parents=True, exist_ok=True)
+        for folder in (run_dir, self.checkpoints):
+            for stale in sweep_temp_files(folder):
+                logger.warning("removed %s, left by a write that a kill interrupted", stale)
         self._to_numpy = state_dict_to_numpy
         device = _torch_device(config.run.device)
         self.source = open_training_source(config.env, Path(config.data.shards), config.run.seed,

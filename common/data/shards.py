@@ -38,7 +38,7 @@ import msgpack
 import numpy as np
 import zstandard
 
-from common.atomic import TEMP_SUFFIX, write_atomically
+from common.atomic import sweep_temp_files, write_atomically
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMA_VERSIONS = (1, 2)
@@ -470,8 +470,7 @@ class DatasetWriter:
         self.transitions_per_shard = transitions_per_shard
         self.compression_level = compression_level
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        for stale in self.out_dir.glob(f".*{TEMP_SUFFIX}"):
-            stale.unlink()
+        sweep_temp_files(self.out_dir)
         self._shards: list[ShardInfo] = []
         self._excluded: dict[int, str] = {}
         self._pending: list[EpisodeBlock] = []

@@ -64,8 +64,11 @@ if [ ! -x "$VENV/bin/python" ]; then
   log "creating virtualenv $VENV"
   "$PYTHON" -m venv "$VENV"
 fi
-log "installing the package and its dependencies into $VENV"
-"$VENV/bin/python" -m pip install -q -e ".[dev]" 2>&1 | grep -v "^WARNING: Location" || true
+log "installing the package and its dependencies into $VENV (versions from deploy/constraints.txt)"
+"$VENV/bin/python" -m pip install -q -c deploy/constraints.txt -e ".[dev]" 2>&1 \
+  | { grep -v "^WARNING: Location" || true; } \
+  || die "pip could not install the package; see its output above"
+"$VENV/bin/python" -m pip check || die "the installed Python packages conflict; see the list above"
 "$VENV/bin/python" -c "import mani_skill2, sapien, torch, ray" \
   || die "the Python dependencies did not install; see the pip output above"
 

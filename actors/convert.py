@@ -13,9 +13,10 @@ target and the target env's own controller, so no twin is simulated (ManiSkill2'
 doubling the cost of every soft-body step). For the other conversions a twin env in the source mode
 runs alongside, as in ManiSkill2.
 
-Episodes whose converted replay does not end in success are excluded, with the reason, in the
-manifest. Shards are written through ``common.data.shards`` in episode-id order, so a resumed or
-crash-interrupted conversion produces the same bytes as a clean one; a rerun skips finished episodes.
+Episodes whose converted replay does not end in success, or whose demo holds an action outside the
+source control mode's range, are excluded, with the reason, in the manifest. Shards are written
+through ``common.data.shards`` in episode-id order, so a resumed or crash-interrupted conversion
+produces the same bytes as a clean one; a rerun skips finished episodes.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ TWIN_CONVERSIONS = {
     ),
     "pd_joint_delta_pos": ("pd_joint_pos",),
 }
+ACTION_RANGE_SLACK = 0.05  # of each action dimension's range: beyond it a demo action is refused
 MAX_TRIES_PER_STEP = 2  # as ManiSkill2's replay_trajectory: a clipped step is followed by one more
 # Demo env_kwargs the conversion sets itself (level_dir is a path on the recording machine).
 _OWN_ENV_KWARGS = ("obs_mode", "control_mode", "render_mode", "level_dir", "bg_name")
@@ -188,6 +190,10 @@ class ConversionWorker:
         started = time.perf_counter()
         self._restore(self.env, episode)
         recorder = StepRecorder(self.env, self.env.observe())
+        problem = self.action_range_problem(episode.actions)
+        if problem is not None:
+            return recorded_episode(self.env, recorder, episode.episode_id, False, problem, 0,
+                                    time.perf_counter() - started, self.plan.goal_points)
         if self.twin is not None:
             self._restore(self.twin, episode)
         n_clipped = self._replay(recorder, episode.actions)
@@ -195,6 +201,22 @@ class ConversionWorker:
         reason = "" if success else _failure_reason(recorder, episode)
         return recorded_episode(self.env, recorder, episode.episode_id, success, reason, n_clipped,
                                 time.perf_counter() - started, self.plan.goal_points)
+
+    def action_range_problem(self, actions: np.ndarray) -> str | None:
+        """The first demo action outside the source control mode's range by more than
+        ``ACTION_RANGE_SLACK`` of it, or None. The env would clip such an action silently; a demo that
+        holds one was not recorded by this env (a damaged or foreign file), so it is excluded instead."""
+        mode = self.plan.source_mode
+        space = self.env.unwrapped.agent.controllers[mode].action_space
+        low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+        slack = ACTION_RANGE_SLACK * (high - low)
+        outside = (actions < low - slack) | (actions > high + slack)
+        if not outside.any():
+            return None
+        step, dim = (int(index) for index in np.argwhere(outside)[0])
+        return (f"demo action {actions[step, dim]:.4g} at step {step} (dimension {dim}) lies outside the "
+                f"{mode} range [{low[dim]:.4g}, {high[dim]:.4g}] ({int(outside.any(axis=1).sum())} steps "
+                "out of range); the demo was not recorded by this env")
 
     @staticmethod
     def _warm_up(env) -> None:

@@ -10,38 +10,15 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
 from common.config import from_dict
+from common.contracts import EpisodeResult, PolicySpec
 from common.envs import EnvConfig, make_env
-from common.policy import PolicyConfig, build_policy
-
-
-@dataclass
-class PolicySpec:
-    """What a worker needs to rebuild the network that the weights belong to."""
-
-    policy_config: dict[str, Any]
-    state_dim: int
-    action_low: list[float]
-    action_high: list[float]
-
-
-@dataclass
-class EpisodeResult:
-    seed: int
-    success: bool
-    steps: int
-    episode_return: float
-    wall_seconds: float
-    version: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -52,17 +29,15 @@ def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.nda
 class EvalWorker:
     """Hosts one env; ``run_episode(version, [weights_ref], seed)`` plays one deterministic episode."""
 
-    def __init__(self, env_config: dict[str, Any], policy_spec: dict[str, Any], torch_threads: int = 1,
+    def __init__(self, env_config: dict[str, Any], policy_spec: PolicySpec, torch_threads: int = 1,
                  max_episode_steps: int | None = None, hide_gpus: bool = False, export_metrics: bool = False):
         if hide_gpus:
             os.environ["CUDA_VISIBLE_DEVICES"] = ""
         torch.set_num_threads(max(1, torch_threads))
         self.env_config = from_dict(EnvConfig, env_config)
-        spec = PolicySpec(**policy_spec)
         self.env = make_env(self.env_config)
         self.max_episode_steps = max_episode_steps
-        self.policy = build_policy(from_dict(PolicyConfig, spec.policy_config), spec.state_dim,
-                                   spec.action_low, spec.action_high).eval()
+        self.policy = policy_spec.build().eval()
         self.version = -1
         self.metrics = None
         if export_metrics:
@@ -118,7 +93,7 @@ class ActorResources:
     max_restarts: int = 3
 
 
-def make_eval_actor(env_config: dict[str, Any], policy_spec: dict[str, Any], resources: ActorResources,
+def make_eval_actor(env_config: dict[str, Any], policy_spec: PolicySpec, resources: ActorResources,
                     max_episode_steps: int | None = None):
     """Start one EvalWorker as a Ray actor.
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import h5py
 
-from actors.experts import EXPERT_TASKS, make_expert
+from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, RecordedEpisode, record_episode
 from actors.ray_work import EpisodeDispatcher, connect_ray
 from common.atomic import write_atomically
@@ -87,21 +87,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="end an episode once success has held this many steps: the demo then shows "
                         f"the policy how to stay at the goal (default {SUCCESS_HOLD_STEPS})")
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
-    args = parser.parse_args(argv)
-    for name in ("episodes", "workers"):
-        if getattr(args, name) < 1:
-            raise ConfigError(f"--{name} must be at least 1, got {getattr(args, name)}")
-    if args.max_steps is not None and args.max_steps < 1:
-        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
-    if args.success_hold < 1:
-        raise ConfigError(f"--success-hold must be at least 1, got {args.success_hold}")
-    if args.seed < 0:
-        raise ConfigError(f"--seed must not be negative, got {args.seed}")
-    if args.task not in EXPERT_TASKS:
-        raise ConfigError(
-            f"--task {args.task}: no scripted expert; experts exist for {', '.join(EXPERT_TASKS)}"
-        )
-    return args
+    return parser.parse_args(argv)
 
 
 class PartStore:
@@ -181,38 +167,56 @@ def merge_parts(parts: PartStore, seeds: Sequence[int], out_dir: Path) -> int:
     return len(episodes)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    out_dir = Path(args.out)
+def generate(task: str, episodes: int, out_dir: str | Path, *, seed: int = 0, workers: int = 2,
+             sim_device: str = "auto", max_steps: int | None = None, keep_failed: bool = False,
+             success_hold: int = SUCCESS_HOLD_STEPS, address: str | None = None) -> dict[str, Any]:
+    """Run the expert on seeds ``seed .. seed + episodes - 1`` into ``out_dir``; see the module docstring.
+
+    Returns the generation report (what ``generation.json`` holds, plus ``gave_up``: seeds whose workers
+    kept dying, for which nothing was written). Raises ConfigError for bad settings before writing
+    anything.
+    """
+    check_expert_run(task, episodes, workers, seed, max_steps, success_hold)
+    out_dir = Path(out_dir)
     if (out_dir / f"{TRAJECTORY_NAME}.h5").exists():
         raise ConfigError(
             f"--out {out_dir} already holds {TRAJECTORY_NAME}.h5; choose another folder or delete it"
         )
-    seeds = [args.seed + k for k in range(args.episodes)]
-    settings = {
-        "task": args.task, "seeds": seeds, "max_steps": args.max_steps, "keep_failed": args.keep_failed,
-        "success_hold": args.success_hold,
-    }
+    seeds = [seed + k for k in range(episodes)]
+    settings = {"task": task, "seeds": seeds, "max_steps": max_steps, "keep_failed": keep_failed,
+                "success_hold": success_hold}
     parts = PartStore(out_dir, settings)
-    todo = [seed for seed in seeds if parts.outcome(seed) is None]
+    todo = [s for s in seeds if parts.outcome(s) is None]
     started = time.perf_counter()
     report = None
     if todo:
-        report = _run_workers(args, parts, todo, len(seeds))
+        worker = (task, sim_device, max_steps, keep_failed, success_hold)
+        report = _run_workers(worker, workers, address, parts, todo, len(seeds))
         if report.gave_up:
-            print(f"error: {len(report.gave_up)} episodes lost their worker {report.restarts} times "
-                  f"(seeds {report.gave_up}); rerun the same command to retry them", file=sys.stderr)
-            return 1
-    outcomes = [parts.outcome(seed) for seed in seeds]
+            return {"task": task, "gave_up": report.gave_up, "worker_restarts": report.restarts}
+    outcomes = [parts.outcome(s) for s in seeds]
     n_kept = merge_parts(parts, seeds, out_dir)
-    summary = _summary(args, outcomes, n_kept, report, time.perf_counter() - started)
+    summary = _summary(task, sim_device, outcomes, n_kept, report, time.perf_counter() - started)
     write_atomically(out_dir / REPORT_FILE, json.dumps(summary, indent=1))
     parts.remove()
-    succeeded = summary["n_success"]
-    print(f"{args.task}: expert success {succeeded}/{len(seeds)} ({summary['success_rate']:.0%}), "
-          f"kept {n_kept}, dropped {summary['n_dropped']}, worker restarts {summary['worker_restarts']}, "
-          f"{summary['wall_seconds']:.0f} s", flush=True)
-    for outcome in outcomes:
+    return {**summary, "gave_up": []}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out_dir = Path(args.out)
+    summary = generate(args.task, args.episodes, out_dir, seed=args.seed, workers=args.workers,
+                       sim_device=args.sim_device, max_steps=args.max_steps, keep_failed=args.keep_failed,
+                       success_hold=args.success_hold, address=args.address)
+    if summary["gave_up"]:
+        print(f"error: {len(summary['gave_up'])} episodes lost their worker {summary['worker_restarts']} "
+              f"times (seeds {summary['gave_up']}); rerun the same command to retry them", file=sys.stderr)
+        return 1
+    n_kept = summary["n_kept"]
+    print(f"{args.task}: expert success {summary['n_success']}/{summary['n_episodes']} "
+          f"({summary['success_rate']:.0%}), kept {n_kept}, dropped {summary['n_dropped']}, worker restarts "
+          f"{summary['worker_restarts']}, {summary['wall_seconds']:.0f} s", flush=True)
+    for outcome in summary["episodes"]:
         if not outcome["success"]:
             print(f"  seed {outcome['seed']}: {outcome['reason']}", flush=True)
     if n_kept == 0:
@@ -222,19 +226,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _run_workers(args: argparse.Namespace, parts: PartStore, todo: list[int], total: int):
+def _run_workers(worker: tuple, workers: int, address: str | None, parts: PartStore, todo: list[int],
+                 total: int):
     import ray
     from tqdm import tqdm
 
-    connect_ray(args.address, num_cpus=args.workers)
+    task = worker[0]
+    connect_ray(address, num_cpus=workers)
     worker_class = ray.remote(num_cpus=1)(ExpertWorker)
-    dispatcher = EpisodeDispatcher(
-        lambda: worker_class.remote(args.task, args.sim_device, args.max_steps, args.keep_failed,
-                                    args.success_hold),
-        n_workers=min(args.workers, len(todo)),
-        method="run",
-    )
-    progress = tqdm(total=total, initial=total - len(todo), unit="episode", desc=f"{args.task} expert")
+    dispatcher = EpisodeDispatcher(lambda: worker_class.remote(*worker), n_workers=min(workers, len(todo)),
+                                   method="run")
+    progress = tqdm(total=total, initial=total - len(todo), unit="episode", desc=f"{task} expert")
     counts = {"ok": 0, "dropped": 0}
 
     def on_result(seed: int, recorded: RecordedEpisode) -> None:
@@ -252,14 +254,13 @@ def _run_workers(args: argparse.Namespace, parts: PartStore, todo: list[int], to
         dispatcher.shutdown()
 
 
-def _summary(
-    args: argparse.Namespace, outcomes: list[dict[str, Any]], n_kept: int, report, wall_seconds: float
-) -> dict[str, Any]:
+def _summary(task: str, sim_device: str, outcomes: list[dict[str, Any]], n_kept: int, report,
+             wall_seconds: float) -> dict[str, Any]:
     n_success = sum(1 for outcome in outcomes if outcome["success"])
     return {
-        "task": args.task,
+        "task": task,
         "control_mode": SOURCE_CONTROL_MODE,
-        "sim_device": args.sim_device,
+        "sim_device": sim_device,
         "n_episodes": len(outcomes),
         "n_success": n_success,
         "success_rate": n_success / len(outcomes),

@@ -37,7 +37,7 @@ from actors.convert import (
     step_to_joint_target,
     write_episodes,
 )
-from actors.experts import EXPERT_TASKS, make_expert
+from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, run_episode
 from actors.ray_work import WorkItemError
 from common.cli import run_cli
@@ -133,15 +133,10 @@ def record(
     same arguments skips the seeds already recorded.
     """
     started = time.perf_counter()
-    for name, value, least in (("episodes", episodes, 1), ("workers", workers, 1), ("n-points", n_points, 1),
-                               ("success-hold", success_hold, 1), ("seed", seed, 0),
-                               ("goal-points", goal_points, 0)):
+    check_expert_run(task, episodes, workers, seed, max_steps, success_hold)
+    for name, value, least in (("n-points", n_points, 1), ("goal-points", goal_points, 0)):
         if value < least:
             raise ConfigError(f"--{name} must be at least {least}, got {value}")
-    if max_steps is not None and max_steps < 1:
-        raise ConfigError(f"--max-steps must be at least 1, got {max_steps}")
-    if task not in EXPERT_TASKS:
-        raise ConfigError(f"--task {task}: no scripted expert; experts exist for {', '.join(EXPERT_TASKS)}")
     if control_mode not in JOINT_TARGET_MODES:
         raise ConfigError(f"--control-mode {control_mode}: the experts' {SOURCE_CONTROL_MODE} targets record "
                           f"directly only into {', '.join(JOINT_TARGET_MODES)}; use actors.generate and "

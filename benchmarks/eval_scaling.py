@@ -15,6 +15,7 @@ import os
 import ray
 
 from benchmarks._canary import canary_policy
+from common.contracts import WeightsVersion
 from evaluator.service import EvalConfig, Evaluator
 
 TARGET = 1.8
@@ -24,9 +25,9 @@ def episodes_per_second(actors: int, episodes: int, steps: int, spec: dict, weig
     config = EvalConfig(episodes=episodes, num_actors=actors, max_episode_steps=steps)
     evaluator = Evaluator(config, {"task": "PickCube-v0", "sim_device": "cpu", "n_points": 256}, spec)
     try:
-        evaluator.submit(0, 0, 1, weights, seeds=[10_000 + i for i in range(actors)])
+        evaluator.submit(WeightsVersion(0, 0, 1), weights, seeds=[10_000 + i for i in range(actors)])
         evaluator.wait()
-        evaluator.submit(1, 0, 1, weights)
+        evaluator.submit(WeightsVersion(1, 0, 1), weights)
         (summary,) = evaluator.wait()
     finally:
         evaluator.close()

@@ -18,6 +18,7 @@ import tempfile
 from pathlib import Path
 
 from common.data.smoke import write_random_action_shards
+from common.run_files import RunFiles
 from learner.config import RunConfig
 
 TARGET = 0.02
@@ -37,7 +38,7 @@ def main() -> None:
                         "--set", "eval.episodes=4", "--set", "eval.max_episode_steps=20",
                         "--set", "env.sim_device=cpu", "--set", "metrics.enabled=false",
                         "--set", "controller.min_evals=1000"], check=True, capture_output=True)
-        summary = json.loads((run_dir / "summary.json").read_text())
+        summary = json.loads((RunFiles(run_dir).summary).read_text())
     fraction = summary["learner_stall_fraction"]
     print(f"training loop {summary['training_seconds']:.1f} s: "
           f"loader wait {summary['loader_wait_seconds']:.3f} s, "

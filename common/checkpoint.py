@@ -26,8 +26,9 @@ import numpy as np
 import torch
 
 from common.atomic import write_atomically
-from common.config import from_dict
-from common.policy import Policy, PolicyConfig, build_policy
+from common.contracts import PolicySpec
+from common.policy import Policy
+from common.run_files import RunFiles
 
 CHECKPOINT_FORMAT = 1
 STATE_ENCODER_KEYS = ("state_encoder.mean", "state_encoder.std", "state_encoder.qvel_mask")
@@ -69,6 +70,21 @@ def upgrade_raw_state_checkpoint(payload: dict[str, Any]) -> None:
     payload["model"].update({key: value.to(some_weight.device) for key, value in identity.items()})
 
 
+def trained_env(payload: dict[str, Any], path: str | Path) -> dict[str, Any] | None:
+    """The env config (plain data) a checkpoint was trained on: recorded in the checkpoint, else, for a
+    checkpoint from before env metadata, the config of the run directory it sits in (as ``best.pt`` or
+    under ``checkpoints/``); None where neither says."""
+    recorded = payload.get("metadata", {}).get("env")
+    if recorded is not None:
+        return dict(recorded)
+    path = Path(path)
+    for folder in (path.parent, path.parent.parent):
+        files = RunFiles(folder)
+        if files.is_run():
+            return dict(files.read_config()["env"])
+    return None
+
+
 def policy_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Policy:
     """The trained policy alone (for actors and the evaluator), in eval mode."""
     return policy_from_payload(load_checkpoint(path, map_location=device), device)
@@ -76,8 +92,7 @@ def policy_from_checkpoint(path: str | Path, device: str | torch.device = "cpu")
 
 def policy_from_payload(payload: dict[str, Any], device: str | torch.device = "cpu") -> Policy:
     """The policy of an already loaded checkpoint, in eval mode."""
-    config = from_dict(PolicyConfig, payload["policy_config"])
-    policy = build_policy(config, payload["state_dim"], payload["action_low"], payload["action_high"])
+    policy = PolicySpec.from_dict(payload).build()
     policy.load_state_dict(payload["model"])
     return policy.to(device).eval()
 

@@ -5,12 +5,9 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from common.config import ConfigError
-from common.data.demos import DemoError
-from common.data.shards import ShardError
-from common.envs.errors import EnvError
+from common.contracts import UserError
 
-USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, EnvError, DemoError, ShardError, FileNotFoundError)
+USER_ERRORS: tuple[type[Exception], ...] = (UserError, FileNotFoundError)
 USAGE_EXIT_CODE = 2
 
 

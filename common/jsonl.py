@@ -15,10 +15,12 @@ import os
 from pathlib import Path
 from typing import Any
 
+from common.contracts import UserError
+
 logger = logging.getLogger(__name__)
 
 
-class JsonlError(ValueError):
+class JsonlError(UserError, ValueError):
     """A committed line of a run log is not a JSON record."""
 
 

@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--episodes and --max-episode-steps must be at least 1")
     import torch
 
-    from common.checkpoint import load_checkpoint, policy_from_payload
+    from common.checkpoint import load_checkpoint, policy_from_payload, trained_env
     from common.config import from_dict
     from common.data.demos import open_demos
     from common.data.loader import PointSampler
@@ -203,11 +203,11 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(args.checkpoint).is_file():
         raise FileNotFoundError(f"checkpoint {args.checkpoint} does not exist")
     payload = load_checkpoint(args.checkpoint)
-    trained_env = payload.get("metadata", {}).get("env")
-    if trained_env is None:
-        raise ConfigError(f"{args.checkpoint} does not record its env; it predates env metadata "
-                          "in checkpoints")
-    env_config = from_dict(EnvConfig, trained_env)
+    trained = trained_env(payload, args.checkpoint)
+    if trained is None:
+        raise ConfigError(f"{args.checkpoint} does not record its env and sits in no run directory; it "
+                          "predates env metadata in checkpoints")
+    env_config = from_dict(EnvConfig, trained)
     dataset = open_dataset(args.shards)
     if dataset.meta.n_points < env_config.n_points or dataset.meta.obs_frame != env_config.obs_frame:
         raise ConfigError(f"{args.shards} holds {dataset.meta.n_points} points in the "

@@ -47,9 +47,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def env_for(payload: dict, task: str | None, sim_device: str | None, level_dir: str | None) -> EnvConfig:
+def env_for(payload: dict, path: str, task: str | None, sim_device: str | None,
+            level_dir: str | None) -> EnvConfig:
     """The env the checkpoint was trained for (frame, points, control mode), on the requested task."""
-    trained = payload.get("metadata", {}).get("env")
+    from common.checkpoint import trained_env
+
+    trained = trained_env(payload, path)
     if trained is None:
         if task is None:
             raise ConfigError("the checkpoint does not record its env; pass --task "
@@ -76,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     from actors.env_actor import state_dict_to_numpy
     from actors.ray_work import connect_ray
     from common.checkpoint import load_checkpoint
+    from common.contracts import PolicySpec, WeightsVersion
     from evaluator.service import EvalConfig, Evaluator
     from evaluator.stats import format_mean_std, format_table
 
@@ -84,10 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(path).is_file():
             raise FileNotFoundError(f"checkpoint {path} does not exist")
         payloads.append(load_checkpoint(path))
-    env = env_for(payloads[0], args.task, args.sim_device, args.level_dir)
+    env = env_for(payloads[0], args.checkpoint[0], args.task, args.sim_device, args.level_dir)
     connect_ray(args.address, dashboard=True, log_to_driver=True)
-    spec = {key: payloads[0][key] for key in ("state_dim", "action_low", "action_high")}
-    spec["policy_config"] = payloads[0]["policy_config"]
+    spec = PolicySpec.from_dict(payloads[0])
     config = EvalConfig(episodes=args.episodes, num_actors=args.workers,
                         max_episode_steps=args.max_episode_steps)
     evaluator = Evaluator(config, to_dict(env), spec)
@@ -99,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             for seeds in seed_lists:
                 job += 1
                 weights = state_dict_to_numpy(payload["model"])
-                evaluator.submit(job, payload["step"], payload["stage"], weights, seeds=seeds)
+                evaluator.submit(WeightsVersion(job, payload["step"], payload["stage"]), weights, seeds=seeds)
         summaries = sorted(evaluator.wait(), key=lambda summary: summary.version)
     finally:
         evaluator.close()

@@ -11,7 +11,6 @@ be reported too.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 
 from common.cli import run_cli
 from common.jsonl import read_jsonl
+from common.run_files import RunFiles
 from evaluator.stats import format_table
 
 FIGURE_SIZE_INCHES = (10.0, 8.0)
@@ -42,17 +42,10 @@ class RunRecords:
 
     @classmethod
     def load(cls, run_dir: str | Path) -> RunRecords:
-        run_dir = Path(run_dir)
-        config_path = run_dir / "config.json"
-        if not config_path.is_file():
-            raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json); pass the directory "
-                                    "that python -m learner.main printed")
-        summary_path = run_dir / "summary.json"
-        return cls(run_dir=run_dir, config=json.loads(config_path.read_text()),
-                   rounds=read_jsonl(run_dir / "train.jsonl"),
-                   evaluations=sorted(read_jsonl(run_dir / "eval.jsonl"), key=lambda rec: rec["version"]),
-                   decisions=read_jsonl(run_dir / "controller.jsonl"),
-                   summary=json.loads(summary_path.read_text()) if summary_path.is_file() else None)
+        files = RunFiles(run_dir)
+        return cls(run_dir=files.root, config=files.read_config(), rounds=read_jsonl(files.train_log),
+                   evaluations=sorted(read_jsonl(files.eval_log), key=lambda record: record["version"]),
+                   decisions=read_jsonl(files.controller_log), summary=files.read_summary())
 
     @property
     def task(self) -> str:
@@ -215,9 +208,9 @@ def markdown(run: RunRecords, picture_name: str) -> str:
 def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[str, Path]:
     """Write report.png and report.md (into the run directory unless ``out_dir``); returns their paths."""
     run = RunRecords.load(run_dir)
-    out = Path(out_dir) if out_dir is not None else run.run_dir
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"png": out / "report.png", "markdown": out / "report.md"}
+    files = RunFiles(out_dir if out_dir is not None else run.run_dir)
+    files.root.mkdir(parents=True, exist_ok=True)
+    paths = {"png": files.report_png, "markdown": files.report_md}
     build_figure(run).savefig(paths["png"], dpi=FIGURE_DPI)
     paths["markdown"].write_text(markdown(run, paths["png"].name))
     return paths

@@ -21,6 +21,7 @@ from typing import Any
 
 from actors.env_actor import ActorResources, make_eval_actor
 from common import metrics
+from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import JsonlAppender
 from evaluator.stats import wilson_interval
 
@@ -67,29 +68,8 @@ class EvaluatorError(RuntimeError):
 
 
 @dataclass
-class EvaluationSummary:
-    version: int
-    step: int
-    stage: int
-    successes: int
-    episodes: int
-    success_rate: float
-    ci_low: float
-    ci_high: float
-    wall_seconds: float
-    episodes_per_second: float
-    actor_deaths: int
-    results: list[dict[str, Any]] = field(default_factory=list)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {key: getattr(self, key) for key in self.__dataclass_fields__}
-
-
-@dataclass
 class _Pending:
-    version: int
-    step: int
-    stage: int
+    weights: WeightsVersion
     weights_ref: Any
     seeds: list[int]
     submitted: float
@@ -100,7 +80,7 @@ class _Pending:
 class Evaluator:
     """Owns the env actor pool and the eval history file (``eval.jsonl``)."""
 
-    def __init__(self, config: EvalConfig, env_config: dict[str, Any], policy_spec: dict[str, Any],
+    def __init__(self, config: EvalConfig, env_config: dict[str, Any], policy_spec: PolicySpec,
                  history_path: str | Path | None = None):
         import ray
 
@@ -119,7 +99,7 @@ class Evaluator:
         self._lock = threading.Lock()
         self._work: collections.deque[tuple[int, int]] = collections.deque()
         self._pending: dict[int, _Pending] = {}
-        self._finished: queue.Queue[EvaluationSummary] = queue.Queue()
+        self._finished: queue.Queue[Evaluation] = queue.Queue()
         self._failure: BaseException | None = None
         self._stop = threading.Event()
         self.grow(config.num_actors)
@@ -154,20 +134,20 @@ class Evaluator:
             logger.info("evaluator grew by %d env actor(s) to %d", added, len(self.actors))
         return added
 
-    def submit(self, version: int, step: int, stage: int, weights: dict[str, Any],
+    def submit(self, version: WeightsVersion, weights: dict[str, Any],
                seeds: list[int] | None = None) -> None:
         """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list (or ``seeds``);
         returns at once."""
         self._raise_failure()
         reference = self._ray.put(weights)
         with self._lock:
-            if version in self._pending:
-                raise ValueError(f"version {version} is already being evaluated")
+            if version.version in self._pending:
+                raise ValueError(f"version {version.version} is already being evaluated")
             seeds = list(seeds) if seeds is not None else self.config.seeds()
-            self._pending[version] = _Pending(version, step, stage, reference, seeds, time.perf_counter())
-            self._work.extend((version, seed) for seed in seeds)
+            self._pending[version.version] = _Pending(version, reference, seeds, time.perf_counter())
+            self._work.extend((version.version, seed) for seed in seeds)
 
-    def poll(self) -> list[EvaluationSummary]:
+    def poll(self) -> list[Evaluation]:
         """Evaluations finished since the last call (never blocks)."""
         self._raise_failure()
         done = []
@@ -181,7 +161,7 @@ class Evaluator:
         with self._lock:
             return len(self._pending)
 
-    def wait(self, timeout: float | None = None) -> list[EvaluationSummary]:
+    def wait(self, timeout: float | None = None) -> list[Evaluation]:
         """Block until every submitted evaluation finished (or ``timeout`` seconds passed)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         done = []
@@ -285,19 +265,20 @@ class Evaluator:
         self._append_history(summary)
         self._finished.put(summary)
 
-    def _append_history(self, summary: EvaluationSummary) -> None:
+    def _append_history(self, summary: Evaluation) -> None:
         if self._history is None:
             return
         self._history.append(summary.to_dict())
 
 
-def summarise(job: _Pending) -> EvaluationSummary:
+def summarise(job: _Pending) -> Evaluation:
     results = [job.results[seed] for seed in job.seeds]
     successes = sum(bool(result["success"]) for result in results)
     low, high = wilson_interval(successes, len(results))
     wall = time.perf_counter() - job.submitted
-    return EvaluationSummary(
-        version=job.version, step=job.step, stage=job.stage, successes=successes, episodes=len(results),
+    return Evaluation(
+        version=job.weights.version, step=job.weights.step, stage=job.weights.stage, successes=successes,
+        episodes=len(results),
         success_rate=successes / len(results), ci_low=low, ci_high=high, wall_seconds=wall,
         episodes_per_second=len(results) / wall if wall > 0 else 0.0, actor_deaths=job.deaths,
         results=results,

@@ -25,6 +25,7 @@ from pathlib import Path
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
+from common.run_files import RunFiles
 from evaluator.report import RunRecords
 from evaluator.stats import (
     difference_interval,
@@ -34,7 +35,7 @@ from evaluator.stats import (
     wilson_interval,
 )
 
-DEFAULT_EVAL_FILE = "eval_best.json"
+DEFAULT_EVAL_FILE = RunFiles(Path()).best_evaluation.name
 METHOD_NAMES = {
     ("pointnet", False): "I: PointNet",
     ("pointnet", True): "II: PointNet + two-stage",
@@ -75,12 +76,12 @@ def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> Se
     run = RunRecords.load(run_dir)
     run_dir, summary = run.run_dir, run.summary
     if summary is None:
-        raise FileNotFoundError(f"{run_dir / 'summary.json'} does not exist: the run has not finished; "
+        raise FileNotFoundError(f"{RunFiles(run_dir).summary} does not exist: the run has not finished; "
                                 f"finish it with python -m learner.main --resume {run_dir}")
     eval_path = run_dir / eval_file
     if not eval_path.is_file():
         raise FileNotFoundError(f"{eval_path} does not exist: evaluate it first: python -m evaluator.main "
-                                f"--checkpoint {run_dir / 'best.pt'} --json {eval_path}")
+                                f"--checkpoint {RunFiles(run_dir).best} --json {eval_path}")
     evaluations = json.loads(eval_path.read_text())
     if not evaluations:
         raise ConfigError(f"{eval_path} holds no evaluation; rerun python -m evaluator.main")

@@ -8,7 +8,6 @@ video codec needed) and downscaled to keep them small enough to attach to a repo
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -24,14 +23,9 @@ def env_config_for(checkpoint: Path, task: str, env_config: EnvConfig | dict[str
     """The env the checkpoint was trained on: given, else recorded in the checkpoint, else its run's
     config.json (older checkpoints), else the task's defaults."""
     if env_config is None:
-        from common.checkpoint import load_checkpoint
+        from common.checkpoint import load_checkpoint, trained_env
 
-        env_config = load_checkpoint(checkpoint).get("metadata", {}).get("env")
-    if env_config is None:
-        for folder in (checkpoint.parent, checkpoint.parent.parent):
-            if (folder / "config.json").is_file():
-                env_config = json.loads((folder / "config.json").read_text())["env"]
-                break
+        env_config = trained_env(load_checkpoint(checkpoint), checkpoint)
     if env_config is None:
         config = EnvConfig(task=task)
     else:

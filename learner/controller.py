@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from common.contracts import EvalResult, Trigger
 from common.jsonl import JsonlAppender, read_jsonl
 from evaluator.stats import adjusted_standard_error
 
@@ -116,34 +117,6 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
-class EvalResult:
-    """Success count of one evaluated version, as the evaluator reports it."""
-
-    version: int
-    step: int
-    stage: int
-    successes: int
-    episodes: int
-    mean_return: float | None = None
-    """Mean episode return (the task's dense reward): breaks ties in success for the best checkpoint."""
-
-    def __post_init__(self) -> None:
-        if self.stage not in (1, 2):
-            raise ValueError(f"stage must be 1 or 2, got {self.stage}")
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
-        if not 0 <= self.successes <= self.episodes:
-            raise ValueError(f"successes must lie in 0..{self.episodes}, got {self.successes}")
-
-    @property
-    def success_rate(self) -> float:
-        return self.successes / self.episodes
-
-    def describe(self) -> str:
-        return f"{self.success_rate:.2f} ({self.successes}/{self.episodes}) at version {self.version}"
-
-
-@dataclass(frozen=True)
 class Decision:
     """What the learner does next. The reload and stage-two settings are set only for a switch."""
 
@@ -154,6 +127,13 @@ class Decision:
     batch_size: int | None = None
     updates_per_round: int | None = None
     reset_optimizer: bool | None = None
+    trigger: Trigger = Trigger.NONE
+    """What ended the stage, for a switch or a stop (``NONE`` otherwise); the reason says it in words."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Decision:
+        """From a decision log record; logs from before ``trigger`` was recorded read as ``NONE``."""
+        return cls(**{**data, "trigger": Trigger(data.get("trigger", Trigger.NONE))})
 
 
 def scaled(value: int, scale: float) -> int:
@@ -298,6 +278,7 @@ class Controller:
         return Decision(
             "continue",
             f"late stage-one result {result.describe()} counts only for the best checkpoint{note}",
+            trigger=Trigger.LATE_RESULT,
         )
 
     def _observe_in_stage(self, result: EvalResult) -> tuple[Decision, dict[str, Any]]:
@@ -328,8 +309,8 @@ class Controller:
             "evals_since_peak": self._evals_since_peak,
             "consecutive_drops": self._consecutive_drops,
         }
-        trigger = self._trigger(result, numbers)
-        if trigger is None:
+        ending = self._trigger(result, numbers)
+        if ending is None:
             if self._evals_in_stage < config.min_evals:
                 progress += f"; decisions wait for {config.min_evals} evaluations in this stage"
             elif not self._learning_started():
@@ -337,9 +318,9 @@ class Controller:
                              f"min_peak_success {config.min_peak_success:.2f}")
             return Decision("continue", f"stage {self._stage}: {progress}"), numbers
         if self._stage == 1 and config.two_stage:
-            return self._switch(result, trigger), numbers
-        self._stopped_by_budget = trigger == self._budget_trigger(result)
-        return self._stop(trigger), numbers
+            return self._switch(result, *ending), numbers
+        self._stopped_by_budget = ending[0] is Trigger.STEP_BUDGET
+        return self._stop(*ending), numbers
 
     def _describe_progress(
         self, result: EvalResult, previous_peak: EvalResult | None, numbers: dict[str, Any]
@@ -383,26 +364,27 @@ class Controller:
                 )
         return None
 
-    def _trigger(self, result: EvalResult, numbers: dict[str, Any]) -> str | None:
-        """The reason the current stage ends at this result, or None."""
+    def _trigger(self, result: EvalResult, numbers: dict[str, Any]) -> tuple[Trigger, str] | None:
+        """What ends the current stage at this result and why, in words; None if nothing does."""
         config = self.config
         forced_at = config.force_switch_at_eval
         if self._stage == 1 and forced_at is not None and self._evals_in_stage >= forced_at:
-            return f"forced by force_switch_at_eval={forced_at} at evaluation {self._evals_in_stage}"
+            return Trigger.FORCED, (f"forced by force_switch_at_eval={forced_at} at evaluation "
+                                    f"{self._evals_in_stage}")
         budget = self._budget_trigger(result)
         if budget is not None:
-            return budget
+            return Trigger.STEP_BUDGET, budget
         if self._evals_in_stage < config.min_evals or not self._learning_started():
             return None
         if self._consecutive_drops >= config.drop_k:
             shortfall = self._best.success_rate - result.success_rate
-            return (
+            return Trigger.DROP_PAST_PEAK, (
                 f"drop past the peak: {self._consecutive_drops} evaluations in a row below the best "
                 f"{self._best.describe()} by more than the noise band (latest {result.describe()}, "
                 f"{shortfall:.2f} below, noise {numbers['drop_band']:.2f})"
             )
         if self._evals_since_peak >= config.patience:
-            return (
+            return Trigger.PLATEAU, (
                 f"plateau: no new peak for {self._evals_since_peak} evaluations "
                 f"(peak {self._peak.describe()} of stage {self._peak.stage}; latest {result.describe()}, "
                 f"a new peak needed > {numbers['new_peak_above']:.2f})"
@@ -427,13 +409,13 @@ class Controller:
     def _learning_started(self) -> bool:
         return self._best is not None and self._best.success_rate > self.config.min_peak_success
 
-    def _switch(self, result: EvalResult, trigger: str) -> Decision:
+    def _switch(self, result: EvalResult, trigger: Trigger, why: str) -> Decision:
         reload = self._best
         batch_size = scaled(self._batch_size, self.config.batch_scale)
         updates = scaled(self._updates_per_round, self.config.updates_scale)
         optimizer = "fresh optimizer state" if self.config.reset_optimizer else "optimizer state kept"
         reason = (
-            f"switch to stage two, {trigger}: reload version {reload.version} (step {reload.step}, "
+            f"switch to stage two, {why}: reload version {reload.version} (step {reload.step}, "
             f"{reload.success_rate:.2f}), batch size {self._batch_size} -> {batch_size}, updates per round "
             f"{self._updates_per_round} -> {updates}, {optimizer}"
         )
@@ -450,15 +432,17 @@ class Controller:
             batch_size=batch_size,
             updates_per_round=updates,
             reset_optimizer=self.config.reset_optimizer,
+            trigger=trigger,
         )
 
-    def _stop(self, trigger: str) -> Decision:
+    def _stop(self, trigger: Trigger, why: str) -> Decision:
         self._stopped = True
         best = self._best
         return Decision(
             "stop",
-            f"stop in stage {self._stage}, {trigger}; final artifact: version {best.version} "
+            f"stop in stage {self._stage}, {why}; final artifact: version {best.version} "
             f"(step {best.step}, stage {best.stage}, {best.success_rate:.2f})",
+            trigger=trigger,
         )
 
     def _noise_band(self, reference: EvalResult, result: EvalResult) -> float:

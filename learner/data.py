@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import logging
-import subprocess
-import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from common.config import ConfigError
 from common.data.loader import LoaderConfig, ShardBatchSource
-from common.data.shards import open_dataset
+from common.data.shards import MANIFEST_NAME, open_dataset
 from common.envs import EnvConfig
 
 if TYPE_CHECKING:
@@ -19,39 +18,63 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
-def _run_step(description: str, command: list[str]) -> None:
-    logger.info("%s: %s", description, " ".join(command))
-    print(f"[learner] {description}", flush=True)
-    result = subprocess.run(command)
-    if result.returncode != 0:
-        raise RuntimeError(f"{description} failed (exit code {result.returncode}): {' '.join(command)}")
+@dataclass(frozen=True)
+class ShardRecipe:
+    """How a run makes its missing shards: convert ``demos``, generating them first where
+    ``generate_episodes`` says so."""
+
+    env: EnvConfig
+    shard_dir: Path
+    demos: Path
+    generate_episodes: int
+    stored_points: int
 
 
-def ensure_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: int, workers: int,
-                  ray_address: str | None, stored_points_factor: int = 1) -> Path:
-    """Shards for ``env`` at ``shards``; converted from ``demos`` (generated first if allowed) if absent."""
+def missing_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: int,
+                   stored_points_factor: int = 1) -> ShardRecipe | None:
+    """None where ``shards`` holds a dataset; else how to make it, after checking that it can be made
+    (nothing is started or written here, so a refusal comes before Ray and the run directory)."""
     shard_dir = Path(shards)
-    if (shard_dir / "manifest.json").is_file():
-        return shard_dir
+    if (shard_dir / MANIFEST_NAME).is_file():
+        return None
     demo_path = Path(demos)
-    address = ["--address", ray_address] if ray_address else []
     if not demo_path.is_file():
         if demo_path.name != "trajectory.h5":
             raise ConfigError(f"data.demos: {demo_path} must be named trajectory.h5 (what actors.generate "
                               "writes) to be generated; point it at DIR/trajectory.h5")
         if generate_episodes <= 0:
-            raise ConfigError(f"data.shards: {shard_dir} has no manifest.json and data.demos {demo_path} "
+            raise ConfigError(f"data.shards: {shard_dir} has no {MANIFEST_NAME} and data.demos {demo_path} "
                               "does not exist; convert demos first or set data.generate_episodes > 0")
-        _run_step(f"generating {generate_episodes} scripted {env.task} demos into {demo_path.parent}", [
-            sys.executable, "-m", "actors.generate", "--task", env.task, "--episodes", str(generate_episodes),
-            "--workers", str(workers), "--out", str(demo_path.parent), "--sim-device", env.sim_device,
-            *address])
-    _run_step(f"converting {demo_path} into shards at {shard_dir}", [
-        sys.executable, "-m", "actors.convert", "--demos", str(demo_path), "--out", str(shard_dir),
-        "--workers", str(workers), "--task", env.task, "--n-points", str(env.n_points * stored_points_factor),
-        "--goal-points", str(env.goal_points), "--frame", env.obs_frame, "--control-mode", env.control_mode,
-        *address])
-    return shard_dir
+    return ShardRecipe(env, shard_dir, demo_path, generate_episodes if not demo_path.is_file() else 0,
+                       env.n_points * stored_points_factor)
+
+
+def make_shards(recipe: ShardRecipe, workers: int, ray_address: str | None) -> None:
+    """Generate (where asked) and convert in this process, on the Ray cluster it is connected to."""
+    from actors.convert import convert, print_summary
+    from actors.generate import generate
+
+    env = recipe.env
+    if recipe.generate_episodes:
+        print(f"[learner] generating {recipe.generate_episodes} scripted {env.task} demos into "
+              f"{recipe.demos.parent}", flush=True)
+        report = generate(env.task, recipe.generate_episodes, recipe.demos.parent, workers=workers,
+                          sim_device=env.sim_device, address=ray_address)
+        if report["gave_up"]:
+            raise RuntimeError(f"generating demos into {recipe.demos.parent}: the workers of seeds "
+                               f"{report['gave_up']} kept dying; rerun to resume")
+        if not report["n_kept"]:
+            raise RuntimeError(f"generating demos into {recipe.demos.parent}: the expert succeeded in no "
+                               "episode, so there is nothing to train on")
+        print(f"[learner] expert success {report['n_success']}/{report['n_episodes']}", flush=True)
+    print(f"[learner] converting {recipe.demos} into shards at {recipe.shard_dir}", flush=True)
+    summary = convert(recipe.demos, recipe.shard_dir, workers=workers, task=env.task,
+                      n_points=recipe.stored_points, obs_frame=env.obs_frame, goal_points=env.goal_points,
+                      control_mode=env.control_mode, sim_device=env.sim_device, address=ray_address)
+    print_summary(summary)
+    if summary.lost_episodes:
+        raise RuntimeError(f"converting {recipe.demos} lost episodes {summary.lost_episodes}; rerun to "
+                           "resume")
 
 
 def check_training_shards(env: EnvConfig, shard_dir: Path, verify: bool = False) -> None:

@@ -44,6 +44,7 @@ from common.checkpoint import (
     save_checkpoint,
 )
 from common.config import from_dict, to_dict
+from common.contracts import PolicySpec
 from common.data.source import BatchSource
 from common.policy import PolicyConfig, build_policy
 
@@ -279,6 +280,13 @@ class Trainer:
         if reset_optimizer:
             self.optimizer = self._new_optimizer()
 
+    @property
+    def policy_spec(self) -> PolicySpec:
+        """What env actors need to rebuild this policy: its own config, which for a checkpoint from
+        before the state encoder is the raw-state one it was trained with, not the run config's."""
+        return PolicySpec.of(self.policy_config, self.source.state_dim, self.policy.head.action_low.tolist(),
+                             self.policy.head.action_high.tolist())
+
     def checkpoint(self) -> dict[str, Any]:
         return {
             "format": CHECKPOINT_FORMAT,
@@ -290,10 +298,7 @@ class Trainer:
             "updates_per_round": self.updates_per_round,
             "seed": self.seed,
             "trainer_config": to_dict(self.config),
-            "policy_config": to_dict(self.policy_config),
-            "state_dim": self.source.state_dim,
-            "action_low": self.policy.head.action_low.tolist(),
-            "action_high": self.policy.head.action_high.tolist(),
+            **self.policy_spec.to_dict(),
             "rng": capture_rng_states(),
             "metadata": self.metadata,
         }

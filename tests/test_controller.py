@@ -7,6 +7,7 @@ import json
 import pytest
 
 from common.config import ConfigError, from_dict, load_config
+from common.contracts import Trigger
 from common.jsonl import read_jsonl
 from learner.controller import Controller, ControllerConfig, Decision, EvalResult, scaled
 
@@ -122,6 +123,7 @@ def test_drop_past_peak_switches_after_drop_k_and_reloads_the_peak():
     assert switch.action == "switch_to_stage_two"
     assert "drop past the peak" in switch.reason
     assert "3 evaluations in a row" in switch.reason
+    assert switch.trigger is Trigger.DROP_PAST_PEAK
     assert (switch.reload_version, switch.reload_step) == (3, 3 * STEPS_PER_EVAL)
 
 
@@ -146,6 +148,7 @@ def test_forced_switch_ignores_a_rising_curve_and_min_evals():
     assert actions(decisions) == ["continue", "switch_to_stage_two"]
     assert "force_switch_at_eval=2" in decisions[-1].reason
     assert decisions[-1].reload_version == 2
+    assert [decision.trigger for decision in decisions] == [Trigger.NONE, Trigger.FORCED]
 
 
 def test_stage_one_step_budget_switches():
@@ -153,6 +156,7 @@ def test_stage_one_step_budget_switches():
     decisions = driver.feed(10, 20, 30)
     assert actions(decisions) == ["continue", "continue", "switch_to_stage_two"]
     assert "stage-one step budget" in decisions[-1].reason
+    assert decisions[-1].trigger is Trigger.STEP_BUDGET
 
 
 def test_switch_scales_batch_and_updates_and_passes_reset_optimizer():
@@ -222,6 +226,7 @@ def test_single_stage_run_stops_instead_of_switching():
     driver = make_driver(two_stage=False, patience=2, min_evals=1)
     decisions = driver.feed(50, 50, 50)
     assert actions(decisions) == ["continue", "continue", "stop"]
+    assert decisions[-1].trigger is Trigger.PLATEAU
     assert driver.controller.stage == 1
 
 
@@ -232,6 +237,7 @@ def test_late_stage_one_result_counts_only_for_the_best():
     late = driver.controller.observe(EvalResult(version=3, step=1500, stage=1, successes=70, episodes=100))
     assert late.action == "continue"
     assert "late stage-one result" in late.reason and "new best" in late.reason
+    assert late.trigger is Trigger.LATE_RESULT
     assert driver.controller.best.version == 3
     state_after = driver.controller.history[-1]["state"]
     assert state_after["peak"] == state_before["peak"]
@@ -522,3 +528,14 @@ def test_a_log_from_before_stopped_by_budget_reopens_by_its_stop_reason(tmp_path
     raised = ControllerConfig(**{**stopped, "stage_one_max_steps": 5 * STEPS_PER_EVAL})
     controller = Controller.resume(raised, 256, 500, log_path)
     assert controller.reopen_if_budget_raised().startswith("reopened") and not controller.stopped
+
+
+def test_the_log_records_the_trigger_and_old_logs_read_as_none(tmp_path):
+    log = tmp_path / "controller.jsonl"
+    driver = make_driver(log_path=log, patience=2, min_evals=1)
+    driver.feed(50, 50, 50)
+    records = read_jsonl(log)
+    assert [record["decision"]["trigger"] for record in records] == ["none", "none", "plateau"]
+    assert Decision.from_dict(records[-1]["decision"]).trigger is Trigger.PLATEAU
+    old = {key: value for key, value in records[-1]["decision"].items() if key != "trigger"}
+    assert Decision.from_dict(old).trigger is Trigger.NONE

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -73,6 +74,7 @@ def pick_shards(pick_demos: Path, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_transitions_and_counts_match_the_source(pick_demos: Path, pick_shards: Path) -> None:
     check_against_source(pick_demos, pick_shards, arm_joints=7)
     manifest = json.loads((pick_shards / MANIFEST_NAME).read_text())
@@ -80,6 +82,7 @@ def test_transitions_and_counts_match_the_source(pick_demos: Path, pick_shards: 
     assert manifest["meta"]["control_mode"] == "pd_joint_delta_pos" and manifest["meta"]["obs_frame"] == "ee"
 
 
+@pytest.mark.slow
 def test_shards_load_into_training_batches(pick_shards: Path) -> None:
     dataset = open_dataset(pick_shards)
     config = LoaderConfig(val_fraction=0.5, prefetch=False)
@@ -90,6 +93,7 @@ def test_shards_load_into_training_batches(pick_shards: Path) -> None:
         assert sum(len(b["action"]) for b in source.validation_batches(64)) > 0
 
 
+@pytest.mark.slow
 def test_tampered_shard_is_refused(pick_shards: Path, tmp_path: Path) -> None:
     copy = tmp_path / "copy"
     shutil.copytree(pick_shards, copy)
@@ -101,6 +105,7 @@ def test_tampered_shard_is_refused(pick_shards: Path, tmp_path: Path) -> None:
         open_dataset(copy).verify()
 
 
+@pytest.mark.slow
 def test_killed_worker_gives_the_same_output(pick_demos: Path, pick_shards: Path, tmp_path: Path) -> None:
     """SIGKILL the worker converting episode 1 mid-replay: retried on a new worker, none lost or doubled."""
     timers = []
@@ -116,6 +121,7 @@ def test_killed_worker_gives_the_same_output(pick_demos: Path, pick_shards: Path
     assert shard_digests(tmp_path / "shards") == shard_digests(pick_shards)
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_episodes(pick_demos: Path, pick_shards: Path) -> None:
     before = (pick_shards / MANIFEST_NAME).read_bytes()
     summary = convert_pick(pick_demos, pick_shards)
@@ -123,6 +129,7 @@ def test_rerun_skips_finished_episodes(pick_demos: Path, pick_shards: Path) -> N
     assert (pick_shards / MANIFEST_NAME).read_bytes() == before
 
 
+@pytest.mark.slow
 def test_interrupted_conversion_resumes_where_it_stopped(pick_demos: Path, pick_shards: Path,
                                                          tmp_path: Path) -> None:
     def interrupt_at_episode_one(episode_id: int, pid: int) -> None:
@@ -144,6 +151,7 @@ def test_interrupted_conversion_resumes_where_it_stopped(pick_demos: Path, pick_
             np.testing.assert_array_equal(getattr(mine, column), getattr(reference, column))
 
 
+@pytest.mark.slow
 def test_failed_replay_is_excluded_with_its_reason(ray_cluster, tmp_path: Path) -> None:
     demos = generate_demos(tmp_path / "demos", "PickCube-v0", 1, 30, "--max-steps", "8", "--keep-failed")
     summary = convert_pick(demos, tmp_path / "shards")
@@ -154,6 +162,7 @@ def test_failed_replay_is_excluded_with_its_reason(ray_cluster, tmp_path: Path) 
     assert manifest["complete"] and manifest["n_episodes"] == 0
 
 
+@pytest.mark.slow
 def test_twin_conversion_agrees_with_the_fast_path(pick_demos: Path) -> None:
     """ManiSkill2's from_pd_joint_pos with its twin env gives the same transitions as the twin-free path."""
     plans = [ConversionPlan(task="PickCube-v0", source_mode="pd_joint_pos", target_mode="pd_joint_delta_pos",
@@ -171,11 +180,29 @@ def test_twin_conversion_agrees_with_the_fast_path(pick_demos: Path) -> None:
     np.testing.assert_array_equal(fast.obs["xyz"], with_twin.obs["xyz"])
 
 
+@pytest.mark.slow
+def test_an_out_of_range_demo_action_excludes_its_episode_with_the_step_named(pick_demos: Path) -> None:
+    """The env would clip 2.4e38 to the joint limit and the episode would convert; it is excluded."""
+    plan = ConversionPlan(task="PickCube-v0", source_mode="pd_joint_pos", target_mode="pd_joint_delta_pos",
+                          sim_device="cpu", n_points=64)
+    with open_demos(pick_demos) as demos:
+        episode = demos.episode(0)
+    actions = episode.actions.copy()
+    actions[5, 2] = 2.4e38
+    worker = ConversionWorker(plan)
+    assert worker.start()[1] is None
+    refused = worker.convert(dataclasses.replace(episode, actions=actions))
+    assert not refused.success and refused.n_transitions == 0
+    assert "2.4e+38 at step 5 (dimension 2)" in refused.reason and "pd_joint_pos range" in refused.reason
+    assert worker.convert(episode).success
+
+
 def run_convert(capsys, *argv: str) -> tuple[int, str]:
     code = run_cli(convert_cli.main, list(argv))
     return code, capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demos_of_another_task_are_refused(pick_demos: Path, tmp_path: Path, capsys) -> None:
     code, err = run_convert(capsys, "--demos", str(pick_demos), "--out", str(tmp_path / "out"),
                             "--task", "Fill-v0")
@@ -183,6 +210,7 @@ def test_demos_of_another_task_are_refused(pick_demos: Path, tmp_path: Path, cap
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_truncated_demo_is_refused_naming_the_file(pick_demos: Path, tmp_path: Path, capsys) -> None:
     for name in ("trajectory.h5", "trajectory.json"):
         shutil.copy(pick_demos.parent / name, tmp_path / name)
@@ -193,6 +221,7 @@ def test_truncated_demo_is_refused_naming_the_file(pick_demos: Path, tmp_path: P
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_unconvertible_control_mode_is_refused(pick_demos: Path, tmp_path: Path, capsys) -> None:
     code, err = run_convert(capsys, "--demos", str(pick_demos), "--out", str(tmp_path / "out"),
                             "--control-mode", "pd_ee_pose")
@@ -200,6 +229,7 @@ def test_unconvertible_control_mode_is_refused(pick_demos: Path, tmp_path: Path,
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_other_settings_in_the_same_folder_are_refused(pick_demos: Path, pick_shards: Path, capsys) -> None:
     code, err = run_convert(capsys, "--demos", str(pick_demos), "--out", str(pick_shards),
                             "--n-points", "512")
@@ -235,6 +265,7 @@ def test_help_explains_the_command(capsys) -> None:
         assert phrase in text
 
 
+@pytest.mark.slow
 def test_diagnose_finds_the_shards_and_the_live_env_in_agreement(pick_demos: Path, pick_shards: Path,
                                                                  tmp_path: Path) -> None:
     """``evaluator.diagnose`` on real shards: the live env reproduces their states (parity), the open

@@ -27,6 +27,8 @@ from types import SimpleNamespace
 import pytest
 from private_ray import free_port, head_command, stop_group, token_auth_env
 
+from common.run_files import RunFiles
+
 REPO = Path(__file__).resolve().parents[1]
 DASHBOARD_DIR = REPO / "deploy" / "grafana" / "dashboards"
 PROMETHEUS = shutil.which("prometheus")
@@ -183,7 +185,7 @@ def test_every_dashboard_query_returns_series_from_a_real_run(ray_head, promethe
         log.close()
     learner_log = (tmp_path / "learner.log").read_text()
     assert learner.returncode == 0, learner_log[-3000:]
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["stopped_by_signal"] == "SIGTERM", f"the run ended before the test stopped it: {summary}"
     assert any(job == "ray" for job, _ in health), f"no Ray targets from the service-discovery file: {health}"
     assert all(state == "up" for (job, _), state in health.items() if job == "gp2e-learner"), health

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from actors.env_actor import state_dict_to_numpy
-from common.config import to_dict
+from common.contracts import PolicySpec, WeightsVersion
 from common.jsonl import read_jsonl
 from common.policy import PolicyConfig, build_policy
 from evaluator.service import EvalConfig, Evaluator, EvaluatorError
@@ -21,8 +21,7 @@ ENV_CONFIG = {"task": "PickCube-v0", "sim_device": "cpu", "n_points": 64}
 def policy_spec_and_weights():
     config = PolicyConfig(backbone="pointnet")
     policy = build_policy(config, PICKCUBE_STATE_DIM, [-1.0] * 8, [1.0] * 8)
-    spec = {"policy_config": to_dict(config), "state_dim": PICKCUBE_STATE_DIM, "action_low": [-1.0] * 8,
-            "action_high": [1.0] * 8}
+    spec = PolicySpec.of(config, PICKCUBE_STATE_DIM, [-1.0] * 8, [1.0] * 8)
     return spec, state_dict_to_numpy(policy.state_dict())
 
 
@@ -38,8 +37,8 @@ def test_every_seed_once_per_version_and_history_written(ray_cluster, tmp_path):
     (tmp_path / "eval.jsonl").write_text(json.dumps({"version": 0, "episodes": 4}) + '\n{"version": 9, "epi')
     evaluator = Evaluator(config, ENV_CONFIG, spec, history_path=tmp_path / "eval.jsonl")
     try:
-        evaluator.submit(version=1, step=10, stage=1, weights=weights)
-        evaluator.submit(version=2, step=20, stage=1, weights=weights)
+        evaluator.submit(WeightsVersion(1, 10, 1), weights)
+        evaluator.submit(WeightsVersion(2, 20, 1), weights)
         summaries = {summary.version: summary for summary in evaluator.wait(timeout=300)}
     finally:
         evaluator.close()
@@ -66,7 +65,7 @@ def test_killed_actor_is_restarted_and_its_seed_rerun(ray_cluster, tmp_path):
     config = EvalConfig(episodes=6, num_actors=2, max_episode_steps=25, seed_base=7, max_actor_restarts=2)
     evaluator = Evaluator(config, ENV_CONFIG, spec, history_path=tmp_path / "eval.jsonl")
     try:
-        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        evaluator.submit(WeightsVersion(1, 1, 1), weights)
         kill_an_actor_mid_evaluation(evaluator, ray_cluster)
         (summary,) = evaluator.wait(timeout=600)
     finally:
@@ -81,7 +80,7 @@ def test_an_actor_that_keeps_dying_fails_the_evaluation_clearly(ray_cluster):
     config = EvalConfig(episodes=4, num_actors=1, max_episode_steps=25, max_actor_restarts=0)
     evaluator = Evaluator(config, ENV_CONFIG, spec)
     try:
-        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        evaluator.submit(WeightsVersion(1, 1, 1), weights)
         kill_an_actor_mid_evaluation(evaluator, ray_cluster)
         with pytest.raises(EvaluatorError, match="died 1 times"):
             evaluator.wait(timeout=300)
@@ -110,7 +109,7 @@ def test_a_restarted_actor_that_dies_before_its_first_episode_is_counted(ray_clu
     earlier = eval_worker_pids()  # actors of earlier tests that may still be exiting
     evaluator = Evaluator(config, ENV_CONFIG, spec)
     try:
-        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        evaluator.submit(WeightsVersion(1, 1, 1), weights)
         first = ray_cluster.get(evaluator.actors[0].pid.remote())
         time.sleep(1.0)
         os.kill(first, signal.SIGKILL)
@@ -138,7 +137,7 @@ def test_pool_grows_while_the_cluster_has_room(ray_cluster):
         added = evaluator.grow_to_fit()
         assert added == min(7, free_cpus) and len(evaluator.actors) == 1 + added
         assert added >= 1
-        evaluator.submit(version=1, step=1, stage=1, weights=weights)
+        evaluator.submit(WeightsVersion(1, 1, 1), weights)
         (summary,) = evaluator.wait(timeout=300)
         assert summary.episodes == 2
     finally:

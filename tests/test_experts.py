@@ -31,6 +31,7 @@ def pick_demos(ray_cluster, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_demos_follow_the_official_layout(pick_demos: Path) -> None:
     from mani_skill2.utils.io_utils import load_json
 
@@ -55,6 +56,7 @@ def test_demos_follow_the_official_layout(pick_demos: Path) -> None:
     assert not (pick_demos / generate.PARTS_DIR).exists()
 
 
+@pytest.mark.slow
 def test_maniskill2_replay_tool_reproduces_every_demo(pick_demos: Path, tmp_path: Path) -> None:
     """ManiSkill2's own replay_trajectory replays the actions and keeps only episodes that succeed."""
     import shutil
@@ -73,6 +75,7 @@ def test_maniskill2_replay_tool_reproduces_every_demo(pick_demos: Path, tmp_path
         assert len(replayed) == 2
 
 
+@pytest.mark.slow
 def test_same_seeds_give_the_same_demos_with_any_worker_count(pick_demos: Path, tmp_path: Path) -> None:
     code = run_cli(generate.main, ["--task", "PickCube-v0", "--episodes", "2", "--workers", "1",
                                    "--out", str(tmp_path), "--seed", "10", "--sim-device", "cpu"])
@@ -82,6 +85,7 @@ def test_same_seeds_give_the_same_demos_with_any_worker_count(pick_demos: Path, 
             np.testing.assert_array_equal(two[name]["actions"][()], one[name]["actions"][()])
 
 
+@pytest.mark.slow
 def test_failed_episodes_are_dropped_and_counted(ray_cluster, tmp_path: Path, capsys) -> None:
     code, out, err = run_generate(capsys, "--task", "PickCube-v0", "--episodes", "2", "--workers", "2",
                                   "--out", str(tmp_path / "none"), "--max-steps", "5", "--sim-device", "cpu")
@@ -117,6 +121,7 @@ def test_bad_arguments_give_one_line_errors(argv, message, tmp_path: Path, capsy
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_existing_demos_are_not_overwritten(pick_demos: Path, capsys) -> None:
     before = (pick_demos / "trajectory.h5").read_bytes()
     code, _, err = run_generate(capsys, "--task", "PickCube-v0", "--out", str(pick_demos))
@@ -134,6 +139,7 @@ def test_help_explains_the_command(capsys) -> None:
         assert phrase in text
 
 
+@pytest.mark.slow
 def test_crash_between_the_final_renames_is_finished_by_a_rerun(ray_cluster, tmp_path: Path, capsys,
                                                                 monkeypatch) -> None:
     out = tmp_path / "demos"

@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 from private_ray import RAY, free_port, head_command, stop_group, token_auth_env
 
+from common.run_files import RunFiles
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -57,7 +59,7 @@ def test_job_submit_runs_the_learner_against_a_token_auth_head(token_auth_head, 
         time.sleep(5)
     assert submit.returncode == 0, submit.stdout[-3000:] + submit.stderr[-3000:]
     assert "succeeded" in submit.stdout
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["steps"] == 20 and summary["evaluations"] >= 1
 
 

@@ -38,3 +38,32 @@ def test_the_rule_sees_lazy_imports(tmp_path: Path) -> None:
     module = tmp_path / "module.py"
     module.write_text("def f():\n    from learner.trainer import Trainer\n    import evaluator.stats\n")
     assert imported_packages(module) == {("learner", 2), ("evaluator", 3)}
+
+
+def test_every_error_a_user_can_fix_is_a_user_error_and_one_line_with_exit_code_2(capsys):
+    """run_cli turns exactly the UserError family (and a missing file) into one line and exit 2."""
+    from actors.ray_work import WorkerStartError
+    from common.cli import USAGE_EXIT_CODE, run_cli
+    from common.config import ConfigError
+    from common.contracts import UserError
+    from common.data.demos import DemoError
+    from common.data.shards import ShardError
+    from common.envs.cpu_path import CpuPathError
+    from common.envs.errors import EnvError
+    from common.jsonl import JsonlError
+    from common.run_files import RunDirError
+
+    for error in (ConfigError, EnvError, CpuPathError, WorkerStartError, DemoError, ShardError, JsonlError,
+                  RunDirError, FileNotFoundError):
+        def failing(_argv, error=error):
+            raise error("what to fix, and how")
+
+        assert error is FileNotFoundError or issubclass(error, UserError)
+        assert run_cli(failing, []) == USAGE_EXIT_CODE
+        assert capsys.readouterr().err == "error: what to fix, and how\n"
+
+    def crashing(_argv):
+        raise RuntimeError("a bug")
+
+    with pytest.raises(RuntimeError):
+        run_cli(crashing, [])

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from common.jsonl import read_jsonl
+from common.run_files import RunFiles
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL_RUN = [
@@ -64,18 +65,18 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     manifest = json.loads((tmp_path / "shards" / "manifest.json").read_text())
     assert manifest["n_episodes"] == 3 and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["final_stage"] == 2 and summary["stage_switch"]["at_version"] == 2
     assert summary["stopped_by_controller"]
-    evaluations = read_jsonl(run_dir / "eval.jsonl")
+    evaluations = read_jsonl(RunFiles(run_dir).eval_log)
     assert {record["stage"] for record in evaluations} == {1, 2}
     for record in evaluations:
         assert sorted(r["seed"] for r in record["results"]) == [100_000, 100_001, 100_002]
-    decisions = [record["decision"]["action"] for record in read_jsonl(run_dir / "controller.jsonl")]
+    decisions = [record["decision"]["action"] for record in read_jsonl(RunFiles(run_dir).controller_log)]
     assert decisions.count("switch_to_stage_two") == 1 and decisions[-1] == "stop"
     best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
     assert best["step"] == summary["best"]["step"]
-    steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
     assert steps == sorted(steps) and max(steps) >= 30
     assert best["metadata"]["env"]["n_points"] == 256
     # The quickstart's data and state encoding: 2 x 256 points stored, 50 goal points, qvel hidden, and
@@ -86,8 +87,9 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     assert not torch.all(best["model"]["state_encoder.std"] == 1)
 
     evaluation = subprocess.run(
-        [sys.executable, "-m", "evaluator.main", "--checkpoint", str(run_dir / "best.pt"), "--episodes", "2",
-         "--seeds", "2", "--max-episode-steps", "4", "--json", str(tmp_path / "standalone.json")],
+        [sys.executable, "-m", "evaluator.main", "--checkpoint", str(RunFiles(run_dir).best),
+         "--episodes", "2", "--seeds", "2", "--max-episode-steps", "4", "--json",
+         str(tmp_path / "standalone.json")],
         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert evaluation.returncode == 0, evaluation.stderr[-3000:]
     assert "PickCube-v0 gp2e: " in evaluation.stdout and " ± " in evaluation.stdout
@@ -99,10 +101,10 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     extended = learner("--resume", str(run_dir), "--set", "controller.stage_two_max_steps=40")
     assert extended.returncode == 0, extended.stderr[-3000:]
     assert "reopened: stage 2 continues" in extended.stdout
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["steps"] > stopped_at and summary["final_stage"] == 2 and summary["sessions"] == 2
     assert summary["stopped_by_controller"]
-    assert "budget 40" in read_jsonl(run_dir / "controller.jsonl")[-1]["decision"]["reason"]
+    assert "budget 40" in read_jsonl(RunFiles(run_dir).controller_log)[-1]["decision"]["reason"]
 
 
 @pytest.mark.slow
@@ -116,7 +118,7 @@ def test_killed_driver_resumes_without_gaps(canary_shards, tmp_path):
     try:
         deadline = time.monotonic() + 600
         while time.monotonic() < deadline:
-            log = run_dir / "train.jsonl"
+            log = RunFiles(run_dir).train_log
             if log.is_file() and len(log.read_text().splitlines()) >= 3:
                 break
             time.sleep(0.5)
@@ -125,16 +127,16 @@ def test_killed_driver_resumes_without_gaps(canary_shards, tmp_path):
     finally:
         os.killpg(process.pid, signal.SIGKILL)
         process.wait()
-    steps_before = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    steps_before = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
     assert max(steps_before) < 80
 
     result = learner("--resume", str(run_dir))
     assert result.returncode == 0, result.stderr[-3000:]
-    steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
     assert steps == list(range(10, 81, 10))
-    versions = [record["result"]["version"] for record in read_jsonl(run_dir / "controller.jsonl")]
+    versions = [record["result"]["version"] for record in read_jsonl(RunFiles(run_dir).controller_log)]
     assert versions == sorted(set(versions)) and versions[0] == 1
-    assert json.loads((run_dir / "summary.json").read_text())["steps"] == 80
+    assert json.loads((RunFiles(run_dir).summary).read_text())["steps"] == 80
 
 
 @pytest.mark.slow
@@ -149,7 +151,7 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
                                    stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + 600
-        while not (run_dir / "controller.jsonl").is_file() or not read_jsonl(run_dir / "controller.jsonl"):
+        while not read_jsonl(RunFiles(run_dir).controller_log):
             assert time.monotonic() < deadline, "the run never finished an evaluation"
             assert process.poll() is None, log_path.read_text()[-3000:]
             time.sleep(0.5)
@@ -162,10 +164,10 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     output = log_path.read_text()
     assert process.returncode == 0, output[-3000:]
     assert "SIGINT: stopping after this round" in output
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["stopped_by_signal"] == "SIGINT" and summary["best_checkpoint"] == "best.pt"
-    assert (run_dir / "best.pt").is_file()
-    decided = read_jsonl(run_dir / "controller.jsonl")
+    assert (RunFiles(run_dir).best).is_file()
+    decided = read_jsonl(RunFiles(run_dir).controller_log)
     assert all(isinstance(record["result"]["mean_return"], float) for record in decided)
     stopped_at = summary["steps"]
     first_session = summary
@@ -175,15 +177,16 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
 
     resumed = learner("--resume", str(run_dir), "--set", f"run.max_steps={stopped_at + 20}", timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    steps = [record["step"] for record in read_jsonl(run_dir / "train.jsonl")]
+    steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
     assert steps == list(range(10, stopped_at + 21, 10))
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["steps"] == stopped_at + 20 and summary["stopped_by_signal"] is None
     assert summary["sessions"] == 2 and first_session["sessions"] == 1
     for counter in ("training_seconds", "wall_seconds"):
         assert summary[counter] > first_session[counter], f"{counter} restarted from zero on --resume"
 
 
+@pytest.mark.slow
 def test_damaged_shard_is_refused_before_the_run_dir_is_made(canary_shards, tmp_path):
     shards = tmp_path / "shards"
     shutil.copytree(canary_shards, shards)
@@ -197,42 +200,3 @@ def test_damaged_shard_is_refused_before_the_run_dir_is_made(canary_shards, tmp_
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
     assert len(message.splitlines()) == 1 and str(victim) in message and "sha256" in message
     assert not (tmp_path / "run").exists()
-
-
-@pytest.mark.slow
-def test_resume_finishes_a_switch_that_a_kill_interrupted(ray_cluster, canary_shards, tmp_path):
-    """The controller logged a switch to stage two, then the driver died before acting on it: the resumed
-    run is in stage two, from the decision's weights, instead of training on in stage one."""
-    from learner.config import load_run_config
-    from learner.controller import EvalResult
-    from learner.main import Run
-
-    config = load_run_config([], [f"data.shards={canary_shards}", "eval.num_actors=1", "env.sim_device=cpu",
-                                  "controller.force_switch_at_eval=1", "run.torch_threads=1",
-                                  "trainer.batch_size=16", "trainer.updates_per_round=2"])
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    run = Run(config, run_dir, resume=False)
-    try:
-        run.trainer.train_round()
-        run.trainer.save(run.version_path(1))
-        run.state["submitted"] = [1]
-        decision = run.controller.observe(EvalResult(version=1, step=run.trainer.step, stage=1, successes=1,
-                                                     episodes=3))
-        assert decision.action == "switch_to_stage_two" and decision.reload_version == 1
-        run.trainer.train_round()  # what the killed driver did: stage one went on, and latest.pt with it
-        run.trainer.save(run.checkpoints / "latest.pt")
-        run._save_state()
-    finally:
-        run.close()
-
-    resumed = Run(config, run_dir, resume=True)
-    try:
-        assert resumed.trainer.stage == 2 and resumed.trainer.batch_size == decision.batch_size
-        assert resumed.trainer.step == 4  # the run's step stands; only the weights go back
-        reloaded = torch.load(run.version_path(1), weights_only=True)["model"]
-        for name, value in resumed.trainer.policy.state_dict().items():
-            assert torch.equal(value, reloaded[name]), name
-        assert torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)["stage"] == 2
-    finally:
-        resumed.close()

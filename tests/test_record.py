@@ -43,6 +43,7 @@ def converted(ray_cluster, tmp_path_factory) -> Path:
     return root / "shards"
 
 
+@pytest.mark.slow
 def test_direct_recording_gives_the_transitions_of_generate_then_convert(recorded: Path,
                                                                         converted: Path) -> None:
     direct, reference = open_dataset(recorded), open_dataset(converted)
@@ -63,6 +64,7 @@ def test_direct_recording_gives_the_transitions_of_generate_then_convert(recorde
         np.testing.assert_array_equal(mine.rgb[:20], theirs.rgb[:20])
 
 
+@pytest.mark.slow
 def test_recorded_shards_train(recorded: Path) -> None:
     config = LoaderConfig(val_fraction=0.5, prefetch=False)
     with ShardBatchSource([recorded], seed=0, config=config) as source:
@@ -71,6 +73,7 @@ def test_recorded_shards_train(recorded: Path) -> None:
     assert (batch["rgb"][:, -50:] == -1).all()  # the goal points
 
 
+@pytest.mark.slow
 def test_rerun_skips_recorded_seeds(recorded: Path) -> None:
     before = (recorded / MANIFEST_NAME).read_bytes()
     summary = record_pick(recorded, len(SEEDS), SEEDS[0])
@@ -78,6 +81,7 @@ def test_rerun_skips_recorded_seeds(recorded: Path) -> None:
     assert (recorded / MANIFEST_NAME).read_bytes() == before
 
 
+@pytest.mark.slow
 def test_failed_expert_episode_is_excluded_with_its_reason(ray_cluster, tmp_path: Path) -> None:
     summary = record_pick(tmp_path / "shards", 1, 30, max_steps=8)
     assert (summary.n_converted, summary.n_excluded) == (0, 1)

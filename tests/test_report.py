@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
+from common.run_files import RunFiles
 from evaluator import report
 from evaluator.stats import wilson_interval
 
@@ -45,17 +46,17 @@ def run_dir(tmp_path) -> Path:
     directory = tmp_path / "run-two-stage"
     directory.mkdir()
     config = {"env": {"task": "Fill-v0"}, "policy": {"backbone": "gp2e"}}
-    (directory / "config.json").write_text(json.dumps(config))
+    (RunFiles(directory).config).write_text(json.dumps(config))
     rounds = []
     for step in range(10, 81, 10):
         stage = 1 if step <= STAGE_TWO_START else 2
         rounds.append({"step": step, "stage": stage, "batch_size": 32 if stage == 1 else 25,
                        "updates": 10, "train_loss": 1.0 / step, "validation_loss": 0.5 / step + 0.01,
                        "samples_per_second": 500.0, "seconds": 0.6})
-    write_jsonl(directory / "train.jsonl", rounds)
+    write_jsonl(RunFiles(directory).train_log, rounds)
     evaluations = [eval_record(version, stage, step, successes)
                    for version, (stage, step, successes) in enumerate(SUCCESSES, start=1)]
-    write_jsonl(directory / "eval.jsonl", evaluations)
+    write_jsonl(RunFiles(directory).eval_log, evaluations)
     decisions = []
     for record in evaluations:
         action = "switch_to_stage_two" if record["version"] == SWITCH_VERSION else "continue"
@@ -64,10 +65,10 @@ def run_dir(tmp_path) -> Path:
                           "decision": {"action": action, "reason": f"because | of v{record['version']}",
                                        "reload_version": RELOAD_VERSION if action != "continue" else None}})
     decisions[-1]["decision"]["action"] = "stop"
-    write_jsonl(directory / "controller.jsonl", decisions)
+    write_jsonl(RunFiles(directory).controller_log, decisions)
     best = {key: evaluations[BEST_VERSION - 1][key] for key in ("version", "step", "stage", "successes",
                                                                  "episodes")}
-    (directory / "summary.json").write_text(json.dumps({"steps": 80, "final_stage": 2, "best": best,
+    (RunFiles(directory).summary).write_text(json.dumps({"steps": 80, "final_stage": 2, "best": best,
                                                         "best_checkpoint": "best.pt"}))
     return directory
 
@@ -108,9 +109,9 @@ def test_picture_marks_peak_switch_and_chosen_checkpoint(run_dir):
 
 
 def test_chosen_checkpoint_is_the_one_in_summary_not_the_peak(run_dir):
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((RunFiles(run_dir).summary).read_text())
     summary["best"] = {"version": 3, "step": 30, "stage": 1, "successes": 7, "episodes": EPISODES}
-    (run_dir / "summary.json").write_text(json.dumps(summary))
+    (RunFiles(run_dir).summary).write_text(json.dumps(summary))
     figure = report.build_figure(report.RunRecords.load(run_dir))
     best = next(line for line in figure.axes[0].get_lines() if line.get_label().startswith(report.BEST_LABEL))
     assert (list(best.get_xdata()), list(best.get_ydata())) == ([30], [0.7])
@@ -121,7 +122,7 @@ def test_report_files_have_the_expected_size_and_eval_numbers(run_dir, tmp_path)
     with Image.open(paths["png"]) as picture:
         assert picture.size == EXPECTED_PIXELS
     text = paths["markdown"].read_text()
-    evaluations = report.read_jsonl(run_dir / "eval.jsonl")
+    evaluations = report.read_jsonl(RunFiles(run_dir).eval_log)
 
     table = markdown_rows(text, "| method |")
     best = evaluations[BEST_VERSION - 1]
@@ -150,8 +151,8 @@ def test_report_files_have_the_expected_size_and_eval_numbers(run_dir, tmp_path)
 
 
 def test_unfinished_run_is_reported_from_its_logs(run_dir, tmp_path):
-    (run_dir / "summary.json").unlink()
-    with open(run_dir / "eval.jsonl", "a") as handle:
+    (RunFiles(run_dir).summary).unlink()
+    with open(RunFiles(run_dir).eval_log, "a") as handle:
         handle.write('{"version": 9, "torn')
     paths = report.write_report(run_dir, tmp_path / "out")
     text = paths["markdown"].read_text()
@@ -185,23 +186,23 @@ def test_report_and_episode_gifs_of_a_real_run(canary_shards, tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     with Image.open(run / "report.png") as picture:
         assert picture.size == EXPECTED_PIXELS
-    evaluations = report.read_jsonl(run / "eval.jsonl")
+    evaluations = report.read_jsonl(RunFiles(run).eval_log)
     rows = markdown_rows((run / "report.md").read_text(), EVALUATION_ROWS)
     assert [int(row[0]) for row in rows] == [record["version"] for record in evaluations]
     assert [row[3] for row in rows] == [f"{r['successes']}/{r['episodes']}" for r in evaluations]
 
     video = tmp_path / "video"
-    command = [sys.executable, "-m", "evaluator.main", "--checkpoint", str(run / "best.pt"),
+    command = [sys.executable, "-m", "evaluator.main", "--checkpoint", str(RunFiles(run).best),
                "--episodes", "2", "--seeds", "1", "--seed-base", "100000", "--workers", "1",
                "--max-episode-steps", "5", "--record-video", "2", "--video-dir", str(video),
-               "--json", str(run / "eval_best.json")]
+               "--json", str(RunFiles(run).best_evaluation)]
     evaluation = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert evaluation.returncode == 0, evaluation.stderr[-3000:]
-    [measured] = json.loads((run / "eval_best.json").read_text())
+    [measured] = json.loads((RunFiles(run).best_evaluation).read_text())
     seeds_table = subprocess.run([sys.executable, "-m", "evaluator.table", str(run)], cwd=REPO,
                                  capture_output=True, text=True, timeout=120)
     assert seeds_table.returncode == 0, seeds_table.stderr[-3000:]
-    summary = json.loads((run / "summary.json").read_text())
+    summary = json.loads((RunFiles(run).summary).read_text())
     assert (f"| IV: GP2E + two-stage | PickCube-v0 | 0 | {measured['successes']}/2 = "
             f"{measured['success_rate']:.2f}") in seeds_table.stdout
     assert f"step {summary['best']['step']:,}, stage {summary['best']['stage']}" in seeds_table.stdout

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError
+from common.run_files import RunFiles
 from evaluator import table
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,15 +25,15 @@ def write_run(root: Path, backbone: str, two_stage: bool, seed: int, successes: 
     run_dir.mkdir(parents=True)
     config = {"env": {"task": task}, "run": {"seed": seed}, "policy": {"backbone": backbone},
               "controller": {"two_stage": two_stage}}
-    (run_dir / "config.json").write_text(json.dumps(config))
+    (RunFiles(run_dir).config).write_text(json.dumps(config))
     summary = {"steps": 2030 if two_stage else 2000, "training_seconds": 300.0 + seed,
                "wall_seconds": 600.0 + 10 * seed,
                "best": {"version": 2, "step": 1400, "stage": 1, "successes": 0, "episodes": 10},
                "stage_switch": {"at_version": 2, "at_step": 1400} if two_stage else None}
-    (run_dir / "summary.json").write_text(json.dumps(summary))
+    (RunFiles(run_dir).summary).write_text(json.dumps(summary))
     rounds = [{"step": 100, "validation_loss": 0.05}, {"step": 200, "validation_loss": 0.01 + seed / 1000},
               {"step": 300, "validation_loss": None}]
-    (run_dir / "train.jsonl").write_text("".join(json.dumps(record) + "\n" for record in rounds))
+    (RunFiles(run_dir).train_log).write_text("".join(json.dumps(record) + "\n" for record in rounds))
     if evaluated:
         records = [{"version": index + 1, "successes": count, "episodes": episodes}
                    for index, count in enumerate(successes)]

@@ -13,6 +13,20 @@ _EXPERTS = {
 EXPERT_TASKS = tuple(_EXPERTS)
 
 
+def check_expert_run(task: str, episodes: int, workers: int, seed: int, max_steps: int | None,
+                     success_hold: int) -> None:
+    """ConfigError, naming the flag, unless these settings of an expert run (``actors.generate``,
+    ``actors.record``) are usable."""
+    for name, value, least in (("episodes", episodes, 1), ("workers", workers, 1),
+                               ("success-hold", success_hold, 1), ("seed", seed, 0)):
+        if value < least:
+            raise ConfigError(f"--{name} must be at least {least}, got {value}")
+    if max_steps is not None and max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {max_steps}")
+    if task not in EXPERT_TASKS:
+        raise ConfigError(f"--task {task}: no scripted expert; experts exist for {', '.join(EXPERT_TASKS)}")
+
+
 def make_expert(task: str):
     """The scripted expert for ``task``; ConfigError naming the tasks that have one."""
     if task not in _EXPERTS:

@@ -24,12 +24,14 @@ from typing import Any
 import h5py
 import numpy as np
 
+from common.contracts import UserError
+
 _GROUP_PREFIX = "traj_"
 _STATE_ROWS_PER_READ = 64  # bounds memory while checking large env_states datasets
 _JSON_RECORD_FIELDS = ("episode_id", "episode_seed", "reset_kwargs", "control_mode", "elapsed_steps")
 
 
-class DemoError(ValueError):
+class DemoError(UserError, ValueError):
     """A demo file that cannot be used; the message names the file and, where known, the episode."""
 
 

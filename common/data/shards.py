@@ -39,6 +39,7 @@ import numpy as np
 import zstandard
 
 from common.atomic import sweep_temp_files, write_atomically
+from common.contracts import UserError
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMA_VERSIONS = (1, 2)
@@ -69,7 +70,7 @@ _COMPATIBILITY_FIELDS = (
 )
 
 
-class ShardError(ValueError):
+class ShardError(UserError, ValueError):
     """A dataset or shard that cannot be used; names the file and, where known, the episode."""
 
     def __init__(self, message: str, path: Path | None = None, episode_id: int | None = None):

@@ -1,5 +1,7 @@
 """Errors a user can act on: each message says what to run or change."""
 
+from common.contracts import UserError
 
-class EnvError(RuntimeError):
+
+class EnvError(UserError, RuntimeError):
     """An environment cannot be created as asked (bad task id, missing assets, no usable device)."""

@@ -1,0 +1,227 @@
+"""The training loop (learner.run) in process: a real trainer on synthetic data, a real controller and
+run directory, and a scripted evaluator in place of the Ray one, so the loop's own rules are checked in
+seconds: version order, skipped versions, budgets, the stage switch, and resume after a kill.
+
+The real evaluator and env actors are tested in tests/test_evaluator.py and end to end through
+``learner.main`` in tests/test_learner_main.py.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from common.checkpoint import load_checkpoint
+from common.contracts import EpisodeResult, Evaluation, Trigger, WeightsVersion
+from common.data.source import InMemoryBatchSource
+from common.jsonl import JsonlAppender, read_jsonl
+from common.run_files import RunFiles, RunState
+from learner.config import load_run_config
+from learner.run import Run
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+EPISODES = 3
+
+
+class ScriptedEvaluator:
+    """Evaluates nothing: each submitted version succeeds on ``successes(version)`` of ``EPISODES``
+    episodes. Versions finish only when ``release`` says so (all at once, by default), and finished
+    ones are written to eval.jsonl as the real evaluator does."""
+
+    def __init__(self, files: RunFiles, successes=lambda version: 1, hold=False):
+        self.files = files
+        self.successes = successes
+        self.hold = hold
+        self.submitted: list[WeightsVersion] = []
+        self.pending: dict[int, WeightsVersion] = {}
+        self.ready: list[int] = []
+        self.total_deaths = 0
+        self.history = JsonlAppender(files.eval_log)
+
+    def submit(self, version: WeightsVersion, weights) -> None:
+        assert isinstance(weights["head.action_low"], np.ndarray)
+        self.submitted.append(version)
+        self.pending[version.version] = version
+        if not self.hold:
+            self.ready.append(version.version)
+
+    def release(self, *versions: int) -> None:
+        self.ready.extend(versions)
+
+    def poll(self) -> list[Evaluation]:
+        done = []
+        for number in self.ready:
+            version = self.pending.pop(number)
+            successes = self.successes(number)
+            evaluation = Evaluation(
+                version=number, step=version.step, stage=version.stage, successes=successes,
+                episodes=EPISODES, success_rate=successes / EPISODES, ci_low=0.0, ci_high=1.0,
+                wall_seconds=1.0, episodes_per_second=3.0, actor_deaths=0,
+                results=[EpisodeResult(seed=seed, success=seed < successes, steps=5,
+                                       episode_return=float(number), wall_seconds=0.3,
+                                       version=number).to_dict() for seed in range(EPISODES)])
+            self.history.append(evaluation.to_dict())
+            done.append(evaluation)
+        self.ready = []
+        return done
+
+    def outstanding(self) -> int:
+        return len(self.pending)
+
+    def grow_to_fit(self) -> int:
+        return 0
+
+    def close(self) -> None:
+        pass
+
+
+def synthetic_source() -> InMemoryBatchSource:
+    rng = np.random.default_rng(0)
+    samples, points = 60, 16
+    arrays = {"xyz": rng.normal(size=(samples, points, 3)).astype(np.float32),
+              "rgb": rng.random((samples, points, 3)).astype(np.float32),
+              "state": rng.normal(size=(samples, 5)).astype(np.float32),
+              "action": np.tanh(rng.normal(size=(samples, 3))).astype(np.float32)}
+    return InMemoryBatchSource(arrays, np.repeat(np.arange(6), 10), seed=1, val_fraction=0.2)
+
+
+def config_with(*overrides: str):
+    base = ["policy.backbone=pointnet", "policy.qvel=keep", "trainer.batch_size=8",
+            "trainer.updates_per_round=2", "trainer.validation_batch_size=32",
+            "trainer.keep_host_memory=false", "run.device=cpu", "eval.eval_every=1",
+            "controller.patience=100", "controller.min_evals=100"]
+    return load_run_config([], base + list(overrides))
+
+
+def start(tmp_path, config, resume=False, **evaluator_options):
+    made = {}
+
+    def factory(_config, files, _spec):
+        made["evaluator"] = ScriptedEvaluator(files, **evaluator_options)
+        return made["evaluator"]
+
+    run = Run(config, tmp_path / "run", resume=resume, source=synthetic_source(), evaluator_factory=factory)
+    return run, made["evaluator"]
+
+
+def observed(run: Run) -> list[int]:
+    return [record["result"]["version"] for record in run.controller.history]
+
+
+def test_versions_reach_the_controller_in_order_whatever_order_they_finish(tmp_path):
+    run, evaluator = start(tmp_path, config_with(), hold=True)
+    for _ in range(3):
+        run.trainer.train_round()
+        run.submit_evaluation(force=True)
+    evaluator.release(3, 2)
+    run.observe_finished()
+    assert observed(run) == []  # 2 and 3 wait for 1
+    evaluator.release(1)
+    run.observe_finished()
+    assert observed(run) == [1, 2, 3]
+    assert [v.step for v in evaluator.submitted] == [2, 4, 6]
+
+
+def test_a_backed_up_evaluator_skips_versions_and_counts_them(tmp_path):
+    run, evaluator = start(tmp_path, config_with("run.max_pending_evals=1"), hold=True)
+    run.trainer.train_round()
+    run.submit_evaluation()
+    run.trainer.train_round()
+    run.submit_evaluation()
+    assert [v.version for v in evaluator.submitted] == [1] and run.state.skipped_evals == 1
+    evaluator.release(1)
+    run.observe_finished()
+    run.submit_evaluation()
+    assert [v.version for v in evaluator.submitted] == [1, 2]
+
+
+def test_the_run_trains_to_its_step_budget_and_waits_for_the_last_evaluation(tmp_path):
+    run, evaluator = start(tmp_path, config_with("run.max_steps=6", "eval.eval_every=2"))
+    run.train()
+    summary = run.finish()
+    run.close()
+    assert run.trainer.step == 6
+    # every second round (step 4), then the budget's own step, which no round submitted
+    assert [(v.version, v.step) for v in evaluator.submitted] == [(1, 4), (2, 6)]
+    assert observed(run) == [1, 2]
+    assert summary["steps"] == 6 and summary["evaluations"] == len(evaluator.submitted)
+    assert len(read_jsonl(RunFiles(run.run_dir).train_log)) == 3
+    assert RunFiles(run.run_dir).best.is_file()
+
+
+def test_a_forced_switch_reloads_the_chosen_version_and_scales_the_batch(tmp_path):
+    config = config_with("controller.force_switch_at_eval=2", "run.max_steps=10",
+                         "controller.stage_two_max_steps=4")
+    run, evaluator = start(tmp_path, config, successes=lambda version: 3 if version == 1 else 0)
+    run.train()
+    run.finish()
+    run.close()
+    switch = next(r for r in run.controller.history if r["decision"]["action"] == "switch_to_stage_two")
+    assert switch["decision"]["trigger"] == Trigger.FORCED and switch["decision"]["reload_version"] == 1
+    assert run.trainer.stage == 2 and run.trainer.batch_size == round(8 * 0.8)
+    assert run.state.stage_two_start == 4
+    assert run.trainer.step == 8  # four stage-two steps after the switch at step 4
+    stage_two = [v for v in evaluator.submitted if v.stage == 2]
+    assert stage_two and all(v.step > 4 for v in stage_two)
+    assert load_checkpoint(RunFiles(run.run_dir).latest)["stage"] == 2
+
+
+def test_resume_feeds_finished_evaluations_and_resubmits_lost_ones(tmp_path):
+    run, evaluator = start(tmp_path, config_with(), hold=True)
+    for _ in range(2):
+        run.trainer.train_round()
+        run.submit_evaluation(force=True)
+    run.trainer.save(RunFiles(run.run_dir).latest)
+    evaluator.release(1)
+    evaluator.poll()  # version 1 finished and was logged, but the driver died before observing it
+    run.save_state()
+    run.close()
+
+    resumed, evaluator = start(tmp_path, config_with(), resume=True)
+    resumed.drop_rounds_after_checkpoint()
+    resumed.resubmit_unfinished()
+    assert [v.version for v in evaluator.submitted] == [2]  # lost with the evaluator: evaluated again
+    resumed.observe_finished()
+    assert observed(resumed) == [1, 2]
+    assert resumed.state.sessions == 2
+
+
+def test_resume_redoes_a_switch_that_a_kill_interrupted(tmp_path):
+    config = config_with("controller.force_switch_at_eval=1")
+    run, _ = start(tmp_path, config, hold=True)
+    run.trainer.train_round()
+    run.trainer.save(run.version_path(1))
+    run.state.submitted = [1]
+    decision = run.controller.observe(Evaluation(
+        version=1, step=run.trainer.step, stage=1, successes=1, episodes=3, success_rate=1 / 3, ci_low=0.0,
+        ci_high=1.0, wall_seconds=1.0, episodes_per_second=3.0, actor_deaths=0).result())
+    assert decision.action == "switch_to_stage_two"
+    run.trainer.train_round()  # what the killed driver did: stage one went on, and latest.pt with it
+    run.trainer.save(RunFiles(run.run_dir).latest)
+    run.save_state()
+    run.close()
+
+    resumed, _ = start(tmp_path, config, resume=True, hold=True)
+    assert resumed.trainer.stage == 2 and resumed.trainer.batch_size == decision.batch_size
+    assert resumed.trainer.step == 4  # the run's step stands; only the weights go back
+    reloaded = load_checkpoint(resumed.version_path(1))["model"]
+    for name, value in resumed.trainer.policy.state_dict().items():
+        assert torch.equal(value, reloaded[name]), name
+    assert load_checkpoint(RunFiles(resumed.run_dir).latest)["stage"] == 2
+
+
+def test_the_run_state_round_trips_and_refuses_a_damaged_file(tmp_path):
+    from common.run_files import RunDirError
+
+    path = tmp_path / "state.json"
+    state = RunState(version=3, submitted=[1, 3], skipped_evals=1, rounds=7, sessions=2, stage_two_start=40,
+                     timing={"wall_seconds": 5.0})
+    state.save(path)
+    assert RunState.load(path) == state
+    assert RunState.load(tmp_path / "absent.json") == RunState()
+    path.write_text(json.dumps({"version": 1})[:-3])
+    with pytest.raises(RunDirError, match="state.json is damaged"):
+        RunState.load(path)

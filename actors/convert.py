@@ -22,6 +22,7 @@ produces the same bytes as a clean one; a rerun skips finished episodes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import os
 import sys
@@ -63,18 +64,19 @@ _OWN_ENV_KWARGS = ("obs_mode", "control_mode", "render_mode", "level_dir", "bg_n
 
 @dataclass(frozen=True)
 class ConversionPlan:
-    """What a worker needs to build its simulators; identical for every worker of a conversion."""
+    """What a worker needs to build its simulators; identical for every worker of a conversion.
 
-    task: str
+    ``env`` is the training env the transitions are recorded in (its control mode is the target); the
+    twin, where one is needed, is the same env in ``source_mode`` without observations.
+    """
+
+    env: EnvConfig
     source_mode: str
-    target_mode: str
-    sim_device: str = "auto"
-    n_points: int = 1200
-    obs_frame: str = "ee"
-    goal_points: int = 0
-    level_dir: str | None = None
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
     always_twin: bool = False  # run ManiSkill2's own conversion with its twin even where nothing reads it
+
+    @property
+    def target_mode(self) -> str:
+        return self.env.control_mode
 
     @property
     def needs_twin(self) -> bool:
@@ -171,16 +173,10 @@ class ConversionWorker:
     def start(self) -> tuple[int, str | None]:
         plan = self.plan
         try:
-            self.env = make_env(EnvConfig(
-                task=plan.task, control_mode=plan.target_mode, sim_device=plan.sim_device,
-                n_points=plan.n_points, obs_frame=plan.obs_frame, goal_points=plan.goal_points,
-                level_dir=plan.level_dir, env_kwargs=dict(plan.env_kwargs),
-            ))
+            self.env = make_env(plan.env)
             if plan.needs_twin:
-                self.twin = make_raw_env(EnvConfig(
-                    task=plan.task, control_mode=plan.source_mode, sim_device=plan.sim_device,
-                    level_dir=plan.level_dir, env_kwargs=dict(plan.env_kwargs),
-                ), obs_mode="none")
+                self.twin = make_raw_env(dataclasses.replace(plan.env, control_mode=plan.source_mode),
+                                         obs_mode="none")
                 self._warm_up(self.twin)
         except EnvError as exc:
             return os.getpid(), str(exc)
@@ -193,14 +189,14 @@ class ConversionWorker:
         problem = self.action_range_problem(episode.actions)
         if problem is not None:
             return recorded_episode(self.env, recorder, episode.episode_id, False, problem, 0,
-                                    time.perf_counter() - started, self.plan.goal_points)
+                                    time.perf_counter() - started, self.plan.env.goal_points)
         if self.twin is not None:
             self._restore(self.twin, episode)
         n_clipped = self._replay(recorder, episode.actions)
         success = bool(recorder.success and recorder.success[-1]) and not recorder.crashed
         reason = "" if success else _failure_reason(recorder, episode)
         return recorded_episode(self.env, recorder, episode.episode_id, success, reason, n_clipped,
-                                time.perf_counter() - started, self.plan.goal_points)
+                                time.perf_counter() - started, self.plan.env.goal_points)
 
     def action_range_problem(self, actions: np.ndarray) -> str | None:
         """The first demo action outside the source control mode's range by more than
@@ -404,13 +400,10 @@ def convert(
             raise ConfigError(f"{demos.h5_path}: demos of {demos.env_id}, which this service does not train")
         demos.validate()
         check_conversion(demos.control_mode, control_mode)
-        plan = ConversionPlan(
-            task=demos.env_id, source_mode=demos.control_mode, target_mode=control_mode,
-            sim_device=sim_device, n_points=n_points, obs_frame=obs_frame, goal_points=goal_points,
-            level_dir=level_dir,
-            env_kwargs={k: v for k, v in demos.env_kwargs.items() if k not in _OWN_ENV_KWARGS},
-        )
-        EnvConfig(task=plan.task, sim_device=sim_device, obs_frame=obs_frame)
+        env = EnvConfig(task=demos.env_id, control_mode=control_mode, sim_device=sim_device,
+                        n_points=n_points, obs_frame=obs_frame, goal_points=goal_points, level_dir=level_dir,
+                        env_kwargs={k: v for k, v in demos.env_kwargs.items() if k not in _OWN_ENV_KWARGS})
+        plan = ConversionPlan(env, source_mode=demos.control_mode)
         source = source_name(demos.h5_path)
         writer = resume_writer(out_dir, plan, source, transitions_per_shard)
         finished = writer.finished_episode_ids() if writer is not None else set()
@@ -443,10 +436,10 @@ def resume_writer(
         if not orphans:
             return None
         meta = DatasetMeta.from_dict(decode_shard(orphans[0].read_bytes(), orphans[0])[0]["meta"])
-    asked = {"task": plan.task, "control_mode": plan.target_mode, "obs_frame": plan.obs_frame,
-             "n_points": plan.n_points, "source": source}
+    asked = {"task": plan.env.task, "control_mode": plan.target_mode, "obs_frame": plan.env.obs_frame,
+             "n_points": plan.env.n_points, "source": source}
     differing = [key for key, value in asked.items() if getattr(meta, key) != value]
-    if (meta.goal_points > 0) != (plan.goal_points > 0):
+    if (meta.goal_points > 0) != (plan.env.goal_points > 0):
         differing.append("goal_points")
     if differing:
         raise ShardError(
@@ -483,14 +476,14 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
     order = iter(todo)
     next_id = next(order)
     bar = tqdm(total=summary.n_episodes, initial=summary.n_skipped, unit="episode",
-               desc=f"{plan.task} -> {plan.target_mode}", disable=not progress)
+               desc=f"{plan.env.task} -> {plan.target_mode}", disable=not progress)
 
     def write(result: ConvertedEpisode) -> None:
         nonlocal writer
         if writer is None:
             meta = DatasetMeta(
-                task=plan.task, control_mode=plan.target_mode, obs_frame=plan.obs_frame,
-                n_points=plan.n_points, state_dim=result.state_dim, action_dim=len(result.action_low),
+                task=plan.env.task, control_mode=plan.target_mode, obs_frame=plan.env.obs_frame,
+                n_points=plan.env.n_points, state_dim=result.state_dim, action_dim=len(result.action_low),
                 action_low=tuple(result.action_low), action_high=tuple(result.action_high),
                 goal_cloud=result.goal_cloud, source=source, goal_points=result.goal_points,
                 state_layout=result.state_layout, action_layout=result.action_layout,

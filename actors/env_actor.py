@@ -19,6 +19,7 @@ import torch
 from common.config import from_dict
 from common.contracts import EpisodeResult, PolicySpec
 from common.envs import EnvConfig, make_env
+from common.rollout import play_episode
 
 
 def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -64,21 +65,13 @@ class EvalWorker:
     def run_episode(self, version: int, weights: list[Any], seed: int) -> dict[str, Any]:
         self.load_weights(version, weights)
         started = time.perf_counter()
-        obs, _ = self.env.reset(seed=seed)
-        total_reward, steps, success = 0.0, 0, False
-        limit = self.max_episode_steps
-        while True:
-            obs, reward, terminated, truncated, info = self.env.step(self.policy.act_on(obs))
-            total_reward += float(reward)
-            steps += 1
-            success = bool(info.get("success", False))
-            if terminated or truncated or (limit is not None and steps >= limit):
-                break
+        rollout = play_episode(self.env, self.policy.act_on, seed, self.max_episode_steps)
         wall_seconds = time.perf_counter() - started
         if self.metrics is not None:
             self.metrics.episode_done(wall_seconds)
-        return EpisodeResult(seed=seed, success=success, steps=steps, episode_return=total_reward,
-                             wall_seconds=wall_seconds, version=self.version).to_dict()
+        return EpisodeResult(seed=seed, success=rollout.success, steps=rollout.steps,
+                             episode_return=rollout.episode_return, wall_seconds=wall_seconds,
+                             version=self.version).to_dict()
 
     def close(self) -> None:
         self.env.close()

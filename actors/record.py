@@ -84,14 +84,11 @@ class RecordingWorker:
     def start(self) -> tuple[int, str | None]:
         plan = self.plan
         try:
-            env = make_env(EnvConfig(
-                task=plan.task, control_mode=plan.target_mode, sim_device=plan.sim_device,
-                n_points=plan.n_points, obs_frame=plan.obs_frame, goal_points=plan.goal_points,
-            ))
+            env = make_env(plan.env)
         except EnvError as exc:
             return os.getpid(), str(exc)
         self.env = JointTargetEnv(env, plan.target_mode)
-        self.expert = make_expert(plan.task)
+        self.expert = make_expert(plan.env.task)
         return os.getpid(), None
 
     def record(self, seed: int) -> ConvertedEpisode:
@@ -101,7 +98,7 @@ class RecordingWorker:
         success = outcome.success and not recorder.crashed
         reason = outcome.reason or ("the simulation crashed" if recorder.crashed else "")
         return recorded_episode(self.env.env, recorder, seed, success, reason, self.env.n_clipped,
-                                time.perf_counter() - started, self.plan.goal_points)
+                                time.perf_counter() - started, self.plan.env.goal_points)
 
 
 def record_source(task: str, max_steps: int | None, success_hold: int) -> str:
@@ -141,10 +138,9 @@ def record(
         raise ConfigError(f"--control-mode {control_mode}: the experts' {SOURCE_CONTROL_MODE} targets record "
                           f"directly only into {', '.join(JOINT_TARGET_MODES)}; use actors.generate and "
                           "actors.convert for other modes")
-    EnvConfig(task=task, sim_device=sim_device, obs_frame=obs_frame)
-    plan = ConversionPlan(task=task, source_mode=SOURCE_CONTROL_MODE, target_mode=control_mode,
-                          sim_device=sim_device, n_points=n_points, obs_frame=obs_frame,
-                          goal_points=goal_points)
+    env = EnvConfig(task=task, control_mode=control_mode, sim_device=sim_device, n_points=n_points,
+                    obs_frame=obs_frame, goal_points=goal_points)
+    plan = ConversionPlan(env, source_mode=SOURCE_CONTROL_MODE)
     out_dir = Path(out_dir)
     source = record_source(task, max_steps, success_hold)
     writer = resume_writer(out_dir, plan, source, transitions_per_shard)

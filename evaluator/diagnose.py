@@ -37,6 +37,7 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from common.envs.observation import GOAL_RGB
+from common.rollout import play_episode
 
 UNSEEN_SEED_BASE = 200_000
 ATTENTION_OBSERVATIONS = 32
@@ -149,18 +150,14 @@ def parity(env, block, seed: int) -> dict[str, Any]:
 
 def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
     """One deterministic episode with the task's progress signals tracked step by step."""
-
-    obs, _ = env.reset(seed=seed)
     raw = env.unwrapped
     holds_object = hasattr(raw, "obj") and hasattr(raw.agent, "check_grasp")
     has_goal = hasattr(raw, "obj") and hasattr(raw, "goal_pos")
     signals: dict[str, list[float]] = {}
     grasped = 0
-    info: dict[str, Any] = {}
-    steps = 0
-    while steps < max_steps:
-        steps += 1
-        obs, _, terminated, truncated, info = env.step(policy.act_on(obs))
+
+    def track(info: dict[str, Any]) -> None:
+        nonlocal grasped
         for key, value in info.items():
             if isinstance(value, (bool, int, float, np.number, np.bool_)):
                 signals.setdefault(key, []).append(float(value))
@@ -168,9 +165,10 @@ def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
         if has_goal:
             distance = float(np.linalg.norm(np.asarray(raw.goal_pos) - raw.obj.pose.p))
             signals.setdefault("obj_to_goal_m", []).append(distance)
-        if terminated or truncated:
-            break
-    return {"seed": seed, "success": bool(info.get("success", False)), "steps": steps,
+
+    rollout = play_episode(env, policy.act_on, seed, max_steps, on_step=track)
+    steps = rollout.steps
+    return {"seed": seed, "success": rollout.success, "steps": steps,
             "grasped_fraction": grasped / steps if holds_object else None,
             "signals": {key: {"min": min(values), "final": values[-1]} for key, values in signals.items()
                         if key not in ("success", "elapsed_steps")}}

@@ -17,6 +17,7 @@ from PIL import Image
 from common.atomic import write_atomically
 from common.config import ConfigError, from_dict
 from common.envs import EnvConfig
+from common.rollout import play_episode
 
 
 def env_config_for(checkpoint: Path, task: str, env_config: EnvConfig | dict[str, Any] | None) -> EnvConfig:
@@ -60,13 +61,12 @@ def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out
     paths = []
     try:
         for seed in seeds:
-            obs, _ = env.reset(seed=seed)
-            frames = [render_frame(env, frame_size)]
-            for _ in range(max_steps):
-                obs, _reward, terminated, truncated, _info = env.step(policy.act_on(obs))
+            frames: list[Image.Image] = []
+
+            def grab(_info=None, frames=frames) -> None:
                 frames.append(render_frame(env, frame_size))
-                if terminated or truncated:
-                    break
+
+            play_episode(env, policy.act_on, seed, max_steps, on_step=grab, on_reset=grab)
             path = out / f"{task}-seed{seed}.gif"
             animation = io.BytesIO()
             frames[0].save(animation, format="GIF", save_all=True, append_images=frames[1:],

@@ -21,6 +21,7 @@ from common.cli import run_cli
 from common.data.demos import open_demos
 from common.data.loader import LoaderConfig, ShardBatchSource
 from common.data.shards import MANIFEST_NAME, ShardError, open_dataset
+from common.envs import EnvConfig
 
 ARM_DELTA_LIMIT = 0.1  # rad per step: pd_joint_delta_pos's arm range, normalised to [-1, 1]
 
@@ -165,8 +166,8 @@ def test_failed_replay_is_excluded_with_its_reason(ray_cluster, tmp_path: Path) 
 @pytest.mark.slow
 def test_twin_conversion_agrees_with_the_fast_path(pick_demos: Path) -> None:
     """ManiSkill2's from_pd_joint_pos with its twin env gives the same transitions as the twin-free path."""
-    plans = [ConversionPlan(task="PickCube-v0", source_mode="pd_joint_pos", target_mode="pd_joint_delta_pos",
-                            sim_device="cpu", n_points=256, always_twin=always) for always in (False, True)]
+    env = EnvConfig(task="PickCube-v0", control_mode="pd_joint_delta_pos", sim_device="cpu", n_points=256)
+    plans = [ConversionPlan(env, source_mode="pd_joint_pos", always_twin=always) for always in (False, True)]
     with open_demos(pick_demos) as demos:
         episode = demos.episode(0)
     results = []
@@ -183,8 +184,8 @@ def test_twin_conversion_agrees_with_the_fast_path(pick_demos: Path) -> None:
 @pytest.mark.slow
 def test_an_out_of_range_demo_action_excludes_its_episode_with_the_step_named(pick_demos: Path) -> None:
     """The env would clip 2.4e38 to the joint limit and the episode would convert; it is excluded."""
-    plan = ConversionPlan(task="PickCube-v0", source_mode="pd_joint_pos", target_mode="pd_joint_delta_pos",
-                          sim_device="cpu", n_points=64)
+    plan = ConversionPlan(EnvConfig(task="PickCube-v0", control_mode="pd_joint_delta_pos", sim_device="cpu",
+                                    n_points=64), source_mode="pd_joint_pos")
     with open_demos(pick_demos) as demos:
         episode = demos.episode(0)
     actions = episode.actions.copy()

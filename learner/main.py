@@ -120,10 +120,12 @@ def main(argv: list[str] | None = None) -> int:
     data = config.data
     recipe = missing_shards(config.env, data.shards, data.demos, data.generate_episodes,
                             data.stored_points_factor)
+    if recipe is None:  # shards to train on exist: refuse damaged ones before anything starts
+        check_training_shards(config.env, Path(data.shards), verify=True)
     connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)
     if recipe is not None:
         make_shards(recipe, data.workers, address)
-    check_training_shards(config.env, Path(data.shards), verify=True)
+        check_training_shards(config.env, Path(data.shards), verify=True)
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     try:

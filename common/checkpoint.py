@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from common.atomic import write_atomically
-from common.contracts import PolicySpec
+from common.contracts import PolicySpec, UserError
 from common.policy import Policy
 from common.run_files import RunFiles
 
@@ -46,10 +46,22 @@ def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
+class CheckpointError(UserError, ValueError):
+    """A file that is not a checkpoint this code can read (damaged, truncated, another format)."""
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    payload = torch.load(Path(path), map_location=map_location, weights_only=True)
-    if payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint format {payload.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    try:
+        payload = torch.load(Path(path), map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # torch raises several types for a damaged file (pickle, zip, EOF, runtime)
+        raise CheckpointError(f"{path} is not a readable checkpoint ({type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else 'no detail'}); it is damaged or "
+                              "not a checkpoint") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: checkpoint format {found!r}, expected {CHECKPOINT_FORMAT}")
     if STATE_ENCODER_KEYS[0] not in payload["model"]:
         upgrade_raw_state_checkpoint(payload)
         logger.warning("%s predates the policy's state encoder: loaded with the raw state and qvel it "

@@ -34,3 +34,10 @@ def test_bad_value_is_refused_naming_the_key(override, key):
 def test_the_defaults_and_the_edges_still_load():
     config = load_run_config([], ["metrics.port=0", "eval.actor_num_gpus=0.5", "run.torch_threads=0"])
     assert config.metrics.port == 0 and config.eval.actor_num_gpus == 0.5
+
+
+def test_a_config_file_that_is_not_utf8_is_refused_naming_it(tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes('[run]\nname = "caf\xe9"\n'.encode("latin-1"))
+    with pytest.raises(ConfigError, match="latin1.toml is not UTF-8"):
+        load_run_config([path])

@@ -225,3 +225,13 @@ def test_the_run_state_round_trips_and_refuses_a_damaged_file(tmp_path):
     path.write_text(json.dumps({"version": 1})[:-3])
     with pytest.raises(RunDirError, match="state.json is damaged"):
         RunState.load(path)
+
+
+def test_resume_of_a_run_with_a_damaged_config_is_one_line_and_exit_2(tmp_path, capsys):
+    from common.cli import run_cli
+    from learner import main as learner_main
+
+    RunFiles(tmp_path).config.write_text('{"run": {"seed": 0')
+    assert run_cli(learner_main.main, ["--resume", str(tmp_path)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("error: ") and "config.json is damaged" in error and len(error.splitlines()) == 1

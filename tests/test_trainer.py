@@ -242,3 +242,24 @@ def test_method_presets(name, backbone, two_stage):
     assert config.controller.two_stage is two_stage
     assert (config.controller.batch_scale, config.controller.updates_scale) == (0.8, 0.9)
     assert config.controller.reset_optimizer is False
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "not a dict"])
+def test_a_damaged_checkpoint_is_a_one_line_user_error(source, tmp_path, damage, capsys):
+    from common.checkpoint import CheckpointError, load_checkpoint
+    from common.cli import run_cli
+    from evaluator import main as evaluator_main
+
+    path = tmp_path / "c.pt"
+    if damage == "garbage":
+        path.write_bytes(b"\x00not a checkpoint" * 10)
+    elif damage == "truncated":
+        Trainer(small_config(), PolicyConfig(backbone="pointnet"), source, seed=0).save(path)
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:
+        torch.save([1, 2, 3], path)
+    with pytest.raises(CheckpointError, match="c.pt"):
+        load_checkpoint(path)
+    assert run_cli(evaluator_main.main, ["--checkpoint", str(path)]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: ") and len(error.strip().splitlines()) == 1 and str(path) in error

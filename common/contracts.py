@@ -32,10 +32,6 @@ class Trigger(enum.StrEnum):
     LATE_RESULT = "late_result"
 
 
-def _plain(instance: Any) -> dict[str, Any]:
-    return dataclasses.asdict(instance)
-
-
 @dataclass(frozen=True)
 class PolicySpec:
     """What rebuilds the network that a set of weights belongs to: the policy config (as plain data),
@@ -57,7 +53,7 @@ class PolicySpec:
     @classmethod
     def of(cls, policy_config: Any, state_dim: int, action_low: Any, action_high: Any) -> PolicySpec:
         """From a PolicyConfig dataclass (or its dict) and bounds of any sequence type."""
-        config = policy_config if isinstance(policy_config, dict) else _plain(policy_config)
+        config = policy_config if isinstance(policy_config, dict) else dataclasses.asdict(policy_config)
         return cls(config, state_dim, tuple(action_low), tuple(action_high))
 
     @classmethod
@@ -103,11 +99,7 @@ class EpisodeResult:
     version: int
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> EpisodeResult:
-        return cls(**{name: data[name] for name in cls.__dataclass_fields__})
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -166,7 +158,7 @@ class Evaluation:
                           episodes=self.episodes, mean_return=self.mean_return)
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(self)
+        return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Evaluation:

@@ -260,10 +260,13 @@ class Evaluator:
             job.results[seed] = result
             if len(job.results) < len(job.seeds):
                 return
-            del self._pending[version]
         summary = summarise(job)
         self._append_history(summary)
+        # Queued before it leaves the pending set, so "nothing outstanding and nothing queued" (how
+        # wait() and the learner decide that every evaluation is in) never holds while one is in between.
         self._finished.put(summary)
+        with self._lock:
+            del self._pending[version]
 
     def _append_history(self, summary: Evaluation) -> None:
         if self._history is None:

@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from actors.ray_work import EpisodeDispatcher, WorkItemError, connect_ray
+from actors.pool import ActorPool, WorkItemError, run_episodes
+from actors.ray_work import connect_ray
 from common.cli import run_cli
 from common.config import ConfigError
 from common.data.demos import DemoError, Episode, open_demos
@@ -469,8 +470,7 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
     # per core in every worker; one thread gave 1.45x the throughput per worker on a loaded 2-core box).
     threads = {"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
     worker_class = ray.remote(num_cpus=1, runtime_env={"env_vars": threads})(worker_type)
-    dispatcher = EpisodeDispatcher(lambda: worker_class.remote(*worker_args),
-                                   n_workers=min(workers, len(todo)), method=method)
+    pool = ActorPool(lambda: worker_class.remote(*worker_args), method, on_start=on_start)
     out_dir = summary.out_dir
     waiting: dict[int, ConvertedEpisode] = {}
     order = iter(todo)
@@ -506,14 +506,14 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
             write(waiting.pop(next_id))
             next_id = next(order, None)
         bar.set_postfix(kept=summary.n_converted, excluded=summary.n_excluded,
-                        restarts=dispatcher.report.restarts, transitions=summary.n_transitions)
+                        restarts=pool.report.restarts, transitions=summary.n_transitions)
         bar.update()
 
     try:
-        report = dispatcher.run(todo, on_result, on_start=on_start, payload=payload)
+        report = run_episodes(pool, workers, todo, on_result, payload=payload)
     finally:
         bar.close()
-        dispatcher.shutdown()
+        pool.shutdown()
     summary.worker_restarts = report.restarts
     summary.startup_seconds = report.startup_seconds
     summary.worker_crashes = list(report.crashes)

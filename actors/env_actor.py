@@ -18,7 +18,7 @@ import torch
 
 from common.config import from_dict
 from common.contracts import EpisodeResult, PolicySpec
-from common.envs import EnvConfig, make_env
+from common.envs import EnvConfig, EnvError, make_env
 from common.rollout import play_episode
 
 
@@ -28,7 +28,8 @@ def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.nda
 
 
 class EvalWorker:
-    """Hosts one env; ``run_episode(version, [weights_ref], seed)`` plays one deterministic episode."""
+    """Hosts one env; ``start()`` creates it, ``run_episode(version, [weights_ref], seed)`` plays one
+    deterministic episode."""
 
     def __init__(self, env_config: dict[str, Any], policy_spec: PolicySpec, torch_threads: int = 1,
                  max_episode_steps: int | None = None, hide_gpus: bool = False, export_metrics: bool = False):
@@ -36,7 +37,7 @@ class EvalWorker:
             os.environ["CUDA_VISIBLE_DEVICES"] = ""
         torch.set_num_threads(max(1, torch_threads))
         self.env_config = from_dict(EnvConfig, env_config)
-        self.env = make_env(self.env_config)
+        self.env = None
         self.max_episode_steps = max_episode_steps
         self.policy = policy_spec.build().eval()
         self.version = -1
@@ -45,6 +46,14 @@ class EvalWorker:
             from common.metrics import ActorMetrics
 
             self.metrics = ActorMetrics(self.env_config.task)
+
+    def start(self) -> tuple[int, str | None]:
+        """Create the env: (pid, None), or (pid, the reason) when the simulator cannot be made."""
+        try:
+            self.env = make_env(self.env_config)
+        except EnvError as exc:
+            return os.getpid(), str(exc)
+        return os.getpid(), None
 
     def pid(self) -> int:
         return os.getpid()
@@ -74,7 +83,8 @@ class EvalWorker:
                              version=self.version).to_dict()
 
     def close(self) -> None:
-        self.env.close()
+        if self.env is not None:
+            self.env.close()
 
 
 @dataclass
@@ -83,12 +93,11 @@ class ActorResources:
 
     num_cpus: float = 1.0
     num_gpus: float = 0.0
-    max_restarts: int = 3
 
 
 def make_eval_actor(env_config: dict[str, Any], policy_spec: PolicySpec, resources: ActorResources,
                     max_episode_steps: int | None = None):
-    """Start one EvalWorker as a Ray actor.
+    """Start one EvalWorker as a Ray actor (call its ``start``); ``actors.pool`` replaces it if it dies.
 
     With ``num_gpus > 0`` Ray sets ``CUDA_VISIBLE_DEVICES`` to the actor's own GPU, which the
     soft-body simulator needs (one GPU per process); actors simulating on the CPU with no GPU share
@@ -100,8 +109,7 @@ def make_eval_actor(env_config: dict[str, Any], policy_spec: PolicySpec, resourc
     return actor_class.options(
         num_cpus=resources.num_cpus,
         num_gpus=resources.num_gpus,
-        max_restarts=resources.max_restarts,
-        max_task_retries=0,
+        max_restarts=0,
     ).remote(env_config, policy_spec, torch_threads=max(1, int(resources.num_cpus)),
              max_episode_steps=max_episode_steps,
              hide_gpus=resources.num_gpus == 0 and env_config.get("sim_device") == "cpu",

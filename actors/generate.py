@@ -27,7 +27,8 @@ import h5py
 
 from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, RecordedEpisode, record_episode
-from actors.ray_work import EpisodeDispatcher, connect_ray
+from actors.pool import ActorPool, run_episodes
+from actors.ray_work import connect_ray
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
@@ -234,8 +235,7 @@ def _run_workers(worker: tuple, workers: int, address: str | None, parts: PartSt
     task = worker[0]
     connect_ray(address, num_cpus=workers)
     worker_class = ray.remote(num_cpus=1)(ExpertWorker)
-    dispatcher = EpisodeDispatcher(lambda: worker_class.remote(*worker), n_workers=min(workers, len(todo)),
-                                   method="run")
+    pool = ActorPool(lambda: worker_class.remote(*worker), "run")
     progress = tqdm(total=total, initial=total - len(todo), unit="episode", desc=f"{task} expert")
     counts = {"ok": 0, "dropped": 0}
 
@@ -243,15 +243,15 @@ def _run_workers(worker: tuple, workers: int, address: str | None, parts: PartSt
         parts.save(seed, recorded)
         counts["ok" if recorded.outcome.success else "dropped"] += 1
         progress.set_postfix(
-            success=counts["ok"], failed=counts["dropped"], restarts=dispatcher.report.restarts
+            success=counts["ok"], failed=counts["dropped"], restarts=pool.report.restarts
         )
         progress.update()
 
     try:
-        return dispatcher.run(todo, on_result)
+        return run_episodes(pool, workers, todo, on_result)
     finally:
         progress.close()
-        dispatcher.shutdown()
+        pool.shutdown()
 
 
 def _summary(task: str, sim_device: str, outcomes: list[dict[str, Any]], n_kept: int, report,

@@ -39,7 +39,7 @@ from actors.convert import (
 )
 from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, run_episode
-from actors.ray_work import WorkItemError
+from actors.pool import WorkItemError
 from common.cli import run_cli
 from common.config import ConfigError
 from common.envs import EnvConfig, EnvError, make_env

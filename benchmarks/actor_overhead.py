@@ -29,6 +29,7 @@ def main() -> None:
     seeds = list(range(args.episodes))
 
     direct = EvalWorker(env_config, spec, torch_threads=1, max_episode_steps=args.steps)
+    direct.start()
     direct.run_episode(0, [weights], 999)
     started = time.perf_counter()
     direct_steps = sum(direct.run_episode(0, [weights], seed)["steps"] for seed in seeds)
@@ -38,6 +39,7 @@ def main() -> None:
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     actor = make_eval_actor(env_config, spec, ActorResources(num_cpus=1), max_episode_steps=args.steps)
     reference = ray.put(weights)
+    ray.get(actor.start.remote())
     ray.get(actor.run_episode.remote(0, [reference], 999))
     started = time.perf_counter()
     actor_steps = sum(ray.get(actor.run_episode.remote(0, [reference], seed))["steps"] for seed in seeds)

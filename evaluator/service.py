@@ -2,24 +2,25 @@
 
 A background thread keeps every env actor busy with one episode at a time, drawn from a queue of
 (version, seed) pairs; each version is evaluated on the same fixed seed list, so versions can be
-compared pair by pair. When an actor dies mid-episode its episode goes back to the front of the
-queue and runs again with the same seed on the restarted actor, so every evaluation holds every seed
-exactly once. Deaths are counted; past ``max_restarts`` deaths of one actor the evaluator fails
-with an error that says so, instead of retrying forever.
+compared pair by pair. The actors are an ``actors.pool.ActorPool``, with its fault model: a dead actor
+is replaced and its episode runs again with the same seed, so every evaluation holds every seed exactly
+once; deaths are counted, and a seed that killed its actor more than ``max_actor_restarts`` times (or an
+actor that keeps dying) fails the evaluator with an error that says so, instead of retrying forever.
 """
 
 from __future__ import annotations
 
-import collections
 import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from actors.env_actor import ActorResources, make_eval_actor
+from actors.pool import ActorPool, Died, Finished, RayBackend, WorkersKeepDying
 from common import metrics
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import JsonlAppender
@@ -70,7 +71,6 @@ class EvaluatorError(RuntimeError):
 @dataclass
 class _Pending:
     weights: WeightsVersion
-    weights_ref: Any
     seeds: list[int]
     submitted: float
     results: dict[int, dict[str, Any]] = field(default_factory=dict)
@@ -78,42 +78,48 @@ class _Pending:
 
 
 class Evaluator:
-    """Owns the env actor pool and the eval history file (``eval.jsonl``)."""
+    """Owns the env actor pool and the eval history file (``eval.jsonl``).
+
+    ``backend`` and ``make_actor`` default to Ray and ``make_eval_actor``; tests pass the in-process
+    backend and plain workers, which runs the same scheduling and fault handling without a cluster.
+    """
 
     def __init__(self, config: EvalConfig, env_config: dict[str, Any], policy_spec: PolicySpec,
-                 history_path: str | Path | None = None):
-        import ray
-
-        self._ray = ray
+                 history_path: str | Path | None = None, *, backend: Any = None,
+                 make_actor: Callable[[], Any] | None = None):
         self.config = config
         self.env_config = env_config
         self.policy_spec = policy_spec
         self.history_path = Path(history_path) if history_path else None
         self._history = JsonlAppender(self.history_path) if self.history_path else None
-        self.resources = ActorResources(config.actor_num_cpus, config.actor_num_gpus,
-                                        config.max_actor_restarts)
-        self.actors: list[Any] = []
-        self.deaths: list[int] = []
-        self._alive: list[bool] = []
-        self.total_deaths = 0
+        self.resources = ActorResources(config.actor_num_cpus, config.actor_num_gpus)
+        self.backend = backend if backend is not None else RayBackend()
+        if make_actor is None:
+            def make_actor():
+                return make_eval_actor(env_config, policy_spec, self.resources, config.max_episode_steps)
+        self._pool = ActorPool(make_actor, "run_episode", max_attempts=config.max_actor_restarts + 1,
+                               backend=self.backend)
         self._lock = threading.Lock()
-        self._work: collections.deque[tuple[int, int]] = collections.deque()
         self._pending: dict[int, _Pending] = {}
         self._finished: queue.Queue[Evaluation] = queue.Queue()
         self._failure: BaseException | None = None
+        self._reported_crashes = 0
         self._stop = threading.Event()
         self.grow(config.num_actors)
         self._thread = threading.Thread(target=self._run, name="evaluator", daemon=True)
         self._thread.start()
 
+    @property
+    def actors(self) -> list[Any]:
+        return self._pool.actors
+
+    @property
+    def total_deaths(self) -> int:
+        return self._pool.report.restarts
+
     def grow(self, count: int) -> None:
         """Add ``count`` env actors (e.g. after the cluster gained nodes)."""
-        with self._lock:
-            for _ in range(count):
-                self.actors.append(make_eval_actor(self.env_config, self.policy_spec, self.resources,
-                                                   self.config.max_episode_steps))
-                self.deaths.append(0)
-                self._alive.append(True)
+        self._pool.grow(count)
 
     def grow_to_fit(self) -> int:
         """Add actors while the cluster has free resources for one, up to ``max_actors``; returns how many.
@@ -123,7 +129,7 @@ class Evaluator:
         limit = self.config.max_actors or self.config.num_actors
         added = 0
         while len(self.actors) < limit:
-            free = self._ray.available_resources()
+            free = self.backend.available_resources()
             needs = {"CPU": self.resources.num_cpus, "GPU": self.resources.num_gpus}
             if any(free.get(name, 0.0) < amount for name, amount in needs.items()):
                 break
@@ -139,13 +145,14 @@ class Evaluator:
         """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list (or ``seeds``);
         returns at once."""
         self._raise_failure()
-        reference = self._ray.put(weights)
+        reference = self.backend.share(weights)
+        seeds = list(seeds) if seeds is not None else self.config.seeds()
         with self._lock:
             if version.version in self._pending:
                 raise ValueError(f"version {version.version} is already being evaluated")
-            seeds = list(seeds) if seeds is not None else self.config.seeds()
-            self._pending[version.version] = _Pending(version, reference, seeds, time.perf_counter())
-            self._work.extend((version.version, seed) for seed in seeds)
+            self._pending[version.version] = _Pending(version, seeds, time.perf_counter())
+        for seed in seeds:
+            self._pool.add((version.version, seed), (version.version, [reference], seed))
 
     def poll(self) -> list[Evaluation]:
         """Evaluations finished since the last call (never blocks)."""
@@ -176,9 +183,7 @@ class Evaluator:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10)
-        for actor in self.actors:
-            self._ray.kill(actor, no_restart=True)
-        self.actors = []
+        self._pool.shutdown()
 
     def _raise_failure(self) -> None:
         if self._failure is not None:
@@ -187,69 +192,43 @@ class Evaluator:
     def _run(self) -> None:
         try:
             self._schedule()
+            return
         except EvaluatorError as exc:
             self._failure = exc
-            logger.error("%s", self._failure)
+        except WorkersKeepDying as exc:
+            self._failure = EvaluatorError(f"{exc}; raise eval.max_actor_restarts "
+                                           f"({self.config.max_actor_restarts}) if deaths are expected")
         except Exception as exc:
             self._failure = EvaluatorError(f"evaluator failed: {exc}")
-            logger.error("%s", self._failure)
+        logger.error("%s", self._failure)
 
     def _schedule(self) -> None:
-        in_flight: dict[Any, tuple[int, int, int]] = {}
-        busy: set[int] = set()
         while not self._stop.is_set():
-            with self._lock:
-                for slot in range(len(self.actors)):
-                    if slot in busy or not self._work:
-                        continue
-                    version, seed = self._work.popleft()
-                    job = self._pending[version]
-                    call = self.actors[slot].run_episode.remote(version, [job.weights_ref], seed)
-                    in_flight[call] = (slot, version, seed)
-                    busy.add(slot)
-            if not in_flight:
-                time.sleep(0.05)
-                continue
-            ready, _ = self._ray.wait(list(in_flight), num_returns=1, timeout=0.2)
-            for call in ready:
-                slot, version, seed = in_flight.pop(call)
-                busy.discard(slot)
-                try:
-                    result = self._ray.get(call)
-                except self._ray.exceptions.RayActorError as exc:
-                    # ActorDiedError is always a death, also of a restarted actor that never finished an
-                    # episode (an actor past Ray's restarts fails every call with it, and the limit is what
-                    # ends the run). ActorUnavailableError comes both for a death and while Ray restarts
-                    # the actor: the first one after a success is the death, later ones only wait.
-                    died = not isinstance(exc, self._ray.exceptions.ActorUnavailableError)
-                    if died or self._alive[slot]:
-                        self._alive[slot] = False
-                        self._record_death(slot, version, seed, exc)
-                    else:
-                        self._requeue(version, seed)
-                        time.sleep(0.2)
-                    continue
-                self._alive[slot] = True
-                self._record_result(version, seed, result)
+            self._pool.dispatch()
+            events = self._pool.collect(timeout=0.2)
+            self._report_crashes()
+            for event in events:
+                if isinstance(event, Finished):
+                    self._record_result(*event.item, event.result)
+                else:
+                    self._record_death(event)
 
-    def _requeue(self, version: int, seed: int) -> None:
-        with self._lock:
-            self._work.appendleft((version, seed))
-
-    def _record_death(self, slot: int, version: int, seed: int, error: Exception) -> None:
-        with self._lock:
-            self.deaths[slot] += 1
-            self.total_deaths += 1
+    def _report_crashes(self) -> None:
+        crashes = self._pool.report.crashes[self._reported_crashes:]
+        self._reported_crashes += len(crashes)
+        for crash in crashes:
             metrics.ACTOR_RESTARTS.inc()
+            logger.warning("env actor %s (restarted; limit %d deaths per seed)", crash,
+                           self.config.max_actor_restarts)
+
+    def _record_death(self, death: Died) -> None:
+        version, seed = death.item
+        with self._lock:
             self._pending[version].deaths += 1
-            self._work.appendleft((version, seed))
-            deaths = self.deaths[slot]
-        logger.warning("env actor %d died during seed %d of version %d (death %d of at most %d): %s",
-                       slot, seed, version, deaths, self.config.max_actor_restarts, type(error).__name__)
-        if deaths > self.config.max_actor_restarts:
+        if death.given_up:
             raise EvaluatorError(
-                f"env actor {slot} died {deaths} times (limit max_actor_restarts="
-                f"{self.config.max_actor_restarts}); last error: {str(error).splitlines()[0]}"
+                f"env actors died {death.attempts} times running seed {seed} of version {version} (limit "
+                f"max_actor_restarts={self.config.max_actor_restarts}); last error: {death.error}"
             )
 
     def _record_result(self, version: int, seed: int, result: dict[str, Any]) -> None:

@@ -1,6 +1,8 @@
 """Shared fixtures: one real local Ray cluster per test session (token auth on, as Ray 2.61 defaults),
 the canary shards, and single-threaded torch for modules of tiny tensors."""
 
+import os
+
 import pytest
 
 
@@ -18,9 +20,14 @@ def single_thread():
 
 @pytest.fixture(scope="session")
 def ray_cluster():
+    """Its workers run at the test's priority, as ``connect_ray`` starts them: at Ray's default niceness 15
+    an env actor beside another CPU-heavy job got a few percent of a core and a 300 s wait timed out."""
     import ray
 
+    from actors.ray_work import WORKER_NICENESS_VARIABLE
+
     if not ray.is_initialized():
+        os.environ.setdefault(WORKER_NICENESS_VARIABLE, "0")
         ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()

@@ -2,9 +2,7 @@
 
 import json
 import os
-import queue
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -14,7 +12,7 @@ from actors.env_actor import state_dict_to_numpy
 from common.contracts import PolicySpec, WeightsVersion
 from common.jsonl import read_jsonl
 from common.policy import PolicyConfig, build_policy
-from evaluator.service import EvalConfig, Evaluator, EvaluatorError, _Pending
+from evaluator.service import EvalConfig, Evaluator, EvaluatorError
 
 PICKCUBE_STATE_DIM = 27  # qpos 9, qvel 9, base, tcp and goal positions 3 each
 ENV_CONFIG = {"task": "PickCube-v0", "sim_device": "cpu", "n_points": 64}
@@ -29,36 +27,6 @@ def policy_spec_and_weights():
 
 def seeds_of(summary):
     return sorted(result["seed"] for result in summary.results)
-
-
-class SlowHistory:
-    """An eval.jsonl appender on a slow disk: the append (with its fsync) takes a while."""
-
-    def __init__(self):
-        self.lines = []
-
-    def append(self, record):
-        time.sleep(0.5)
-        self.lines.append(record)
-
-
-def test_wait_returns_an_evaluation_whose_history_line_is_still_being_written():
-    # The scheduler thread's hand-off without Ray: the last seed's result arrives while wait() watches.
-    evaluator = Evaluator.__new__(Evaluator)
-    evaluator._lock = threading.Lock()
-    evaluator._finished = queue.Queue()
-    evaluator._failure = None
-    evaluator._history = SlowHistory()
-    evaluator._pending = {1: _Pending(WeightsVersion(1, 10, 1), None, [5], time.perf_counter())}
-    result = {"seed": 5, "success": True, "steps": 3, "return": 1.0, "wall_seconds": 0.1}
-    worker = threading.Thread(target=evaluator._record_result, args=(1, 5, result))
-    worker.start()
-    try:
-        (summary,) = evaluator.wait(timeout=30)
-    finally:
-        worker.join()
-    assert summary.version == 1 and summary.successes == 1
-    assert evaluator.outstanding() == 0 and len(evaluator._history.lines) == 1
 
 
 @pytest.mark.slow
@@ -148,7 +116,7 @@ def test_a_restarted_actor_that_dies_before_its_first_episode_is_counted(ray_clu
         deadline = time.monotonic() + 300
         while not (replacements := eval_worker_pids() - earlier - {first}) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert replacements, "Ray did not restart the killed env actor"
+        assert replacements, "the pool did not replace the killed env actor"
         for pid in replacements:
             os.kill(pid, signal.SIGKILL)
         with pytest.raises(EvaluatorError, match="died 2 times"):

@@ -42,7 +42,7 @@ def test_the_rule_sees_lazy_imports(tmp_path: Path) -> None:
 
 def test_every_error_a_user_can_fix_is_a_user_error_and_one_line_with_exit_code_2(capsys):
     """run_cli turns exactly the UserError family (and a missing file) into one line and exit 2."""
-    from actors.ray_work import WorkerStartError
+    from actors.pool import WorkerStartError
     from common.cli import USAGE_EXIT_CODE, run_cli
     from common.config import ConfigError
     from common.contracts import UserError

@@ -1,0 +1,344 @@
+"""One fault-tolerant pool of simulator actors, used by generation, conversion and evaluation.
+
+Each actor hosts its simulator(s) for its whole life, because creating a soft-body env costs seconds.
+Work items are episodes, given to an actor one at a time (an episode is seconds to minutes of work, so
+queueing more buys nothing and would make a crash lose more). The fault model, the same for every user:
+
+- An actor that dies (its process killed, out of memory, a simulator segfault) is replaced by a fresh
+  one, and its item goes back to the front of the queue: an item is neither lost nor done twice. Every
+  death is counted, also one while a replacement is still starting.
+- An item whose ``max_attempts`` tries each killed their actor is given up and reported as such; the
+  caller says what that means (conversion reports the lost episode, evaluation fails).
+- An actor slot that dies ``max_attempts`` times without finishing an item or giving one up (deaths
+  while starting count) fails the pool (``WorkersKeepDying``): otherwise an actor that cannot come up
+  would be replaced forever.
+- A simulator that cannot be created (``start`` returns an error) is ``WorkerStartError``, and an item
+  whose method raises is ``WorkItemError``: retrying cannot help either.
+
+Actors offer ``start() -> (pid, error or None)`` and the work method. The pool is driven by its
+owner (``dispatch``, then ``collect``; it is safe to ``add`` and ``grow`` from another thread) and
+reaches actors through a backend: ``RayBackend`` for Ray actors, ``InProcessBackend`` for plain objects,
+so the fault model is a fast test as well as a real-cluster one.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from common.envs.errors import EnvError
+
+DEFAULT_MAX_ATTEMPTS = 3
+
+
+class WorkerStartError(EnvError):
+    """A worker could not create its simulator; the message is the worker's own error."""
+
+
+class WorkItemError(RuntimeError):
+    """The work method raised on an item (a bug or bad data, not a dead worker): retrying cannot help."""
+
+
+class WorkersKeepDying(RuntimeError):
+    """An actor slot died again and again without finishing anything."""
+
+
+class WorkerDied(Exception):
+    """A call found its worker process gone. In-process actors raise it to stand for a crash."""
+
+
+@dataclass
+class PoolReport:
+    """What happened to the actors while the items ran."""
+
+    restarts: int = 0  # actor deaths, each followed by a replacement
+    startup_seconds: float = 0.0  # until the first actors had created their simulators
+    crashes: list[str] = field(default_factory=list)  # one line per death: item and error
+    gave_up: list[Any] = field(default_factory=list)  # items whose every attempt died with its actor
+
+
+@dataclass
+class Finished:
+    item: Any
+    result: Any
+
+
+@dataclass
+class Died:
+    """An actor died running ``item``; ``given_up`` when that was the item's last attempt."""
+
+    item: Any
+    attempts: int
+    error: str
+    given_up: bool
+
+
+class RayBackend:
+    """Actors are Ray actor handles; a call is an ObjectRef."""
+
+    def __init__(self):
+        import ray
+
+        self.ray = ray
+
+    def call(self, actor: Any, method: str, arguments: tuple) -> Any:
+        return getattr(actor, method).remote(*arguments)
+
+    def wait(self, calls: list[Any], timeout: float | None) -> list[Any]:
+        ready, _ = self.ray.wait(calls, num_returns=1, timeout=timeout)
+        return ready
+
+    def result(self, call: Any) -> Any:
+        try:
+            return self.ray.get(call)
+        except self.ray.exceptions.RayTaskError as exc:
+            cause = getattr(exc, "cause", None) or exc
+            raise WorkItemError(f"{type(cause).__name__}: {first_line(cause)}") from None
+        except self.ray.exceptions.RayActorError as exc:
+            raise WorkerDied(first_line(exc)) from None
+
+    def kill(self, actor: Any) -> None:
+        self.ray.kill(actor, no_restart=True)
+
+    def share(self, value: Any) -> Any:
+        """What to pass to many calls: one copy in the object store."""
+        return self.ray.put(value)
+
+    def available_resources(self) -> dict[str, float]:
+        return self.ray.available_resources()
+
+
+class _Call:
+    """An in-process call, already run: its value or its exception."""
+
+    def __init__(self, function: Callable[[], Any]):
+        self.value = self.error = None
+        try:
+            self.value = function()
+        except Exception as exc:  # noqa: BLE001 - handed to the pool as the call's outcome
+            self.error = exc
+
+
+class InProcessBackend:
+    """Plain objects as actors, each call run to the end when it is made, in the caller's thread."""
+
+    def call(self, actor: Any, method: str, arguments: tuple) -> _Call:
+        return _Call(lambda: getattr(actor, method)(*arguments))
+
+    def wait(self, calls: list[_Call], timeout: float | None) -> list[_Call]:
+        return calls[:1]
+
+    def result(self, call: _Call) -> Any:
+        if isinstance(call.error, WorkerDied):
+            raise call.error
+        if call.error is not None:
+            raise WorkItemError(f"{type(call.error).__name__}: {first_line(call.error)}")
+        return call.value
+
+    def kill(self, actor: Any) -> None:
+        close = getattr(actor, "close", None)
+        if close is not None:
+            close()
+
+    def share(self, value: Any) -> Any:
+        return value
+
+    def available_resources(self) -> dict[str, float]:
+        return {}
+
+
+_STARTING = object()  # marks a call to an actor's start()
+
+
+@dataclass
+class _Slot:
+    actor: Any
+    pid: int | None = None
+    busy: bool = True  # starting counts as busy
+    deaths_in_a_row: int = 0
+
+
+class ActorPool:
+    """Actors made by ``make_actor`` running ``method`` on queued items; see the module docstring."""
+
+    def __init__(self, make_actor: Callable[[], Any], method: str, *,
+                 max_attempts: int = DEFAULT_MAX_ATTEMPTS, backend: Any = None,
+                 on_start: Callable[[Any, int | None], None] | None = None):
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be at least 1, got {max_attempts}")
+        self.make_actor = make_actor
+        self.method = method
+        self.max_attempts = max_attempts
+        self.backend = backend if backend is not None else RayBackend()
+        self.on_start = on_start
+        self.report = PoolReport()
+        self._slots: list[_Slot] = []
+        self._queue: deque[Any] = deque()
+        self._arguments: dict[Any, tuple] = {}
+        self._attempts: dict[Any, int] = {}
+        self._calls: dict[Any, tuple[int, Any]] = {}  # call -> (slot, item, or _STARTING)
+        self._lock = threading.Lock()
+        self._created = time.perf_counter()
+        self._first_started = False
+
+    @property
+    def actors(self) -> list[Any]:
+        return [slot.actor for slot in self._slots]
+
+    @property
+    def pids(self) -> list[int | None]:
+        return [slot.pid for slot in self._slots]
+
+    def grow(self, count: int) -> None:
+        """Add ``count`` actors; they take items once their ``start`` has returned."""
+        with self._lock:
+            for _ in range(count):
+                self._slots.append(_Slot(self.make_actor()))
+                self._start(len(self._slots) - 1)
+
+    def add(self, item: Any, arguments: tuple | None = None) -> None:
+        """Queue ``item``; the work method gets ``arguments`` (default: the item itself)."""
+        with self._lock:
+            if item in self._arguments:
+                raise ValueError(f"{item!r} is already queued or running")
+            self._arguments[item] = arguments if arguments is not None else (item,)
+            self._attempts[item] = 0
+            self._queue.append(item)
+
+    def outstanding(self) -> int:
+        """Items queued or running."""
+        with self._lock:
+            return len(self._arguments)
+
+    def dispatch(self) -> None:
+        """Give queued items to idle actors, in queue order."""
+        with self._lock:
+            for index, slot in enumerate(self._slots):
+                if not self._queue:
+                    return
+                if slot.busy:
+                    continue
+                item = self._queue.popleft()
+                self._attempts[item] += 1
+                slot.busy = True
+                call = self.backend.call(slot.actor, self.method, self._arguments[item])
+                self._calls[call] = (index, item)
+                if self.on_start is not None:
+                    self.on_start(item, slot.pid)
+
+    def collect(self, timeout: float | None = None) -> list[Finished | Died]:
+        """Wait up to ``timeout`` seconds (None: until one returns) for calls; what they gave, in order."""
+        with self._lock:
+            calls = list(self._calls)
+        if not calls:
+            time.sleep(timeout or 0.0)
+            return []
+        ready = self.backend.wait(calls, timeout)
+        events: list[Finished | Died] = []
+        with self._lock:
+            for call in ready:
+                index, item = self._calls.pop(call)
+                if item is _STARTING:
+                    self._started(index, call)
+                else:
+                    events.extend(self._returned(index, item, call))
+        return events
+
+    def shutdown(self) -> None:
+        with self._lock:
+            for slot in self._slots:
+                self.backend.kill(slot.actor)
+            self._slots = []
+            self._calls = {}
+
+    def _start(self, index: int) -> None:
+        self._calls[self.backend.call(self._slots[index].actor, "start", ())] = (index, _STARTING)
+
+    def _started(self, index: int, call: Any) -> None:
+        slot = self._slots[index]
+        try:
+            pid, error = self.backend.result(call)
+        except WorkerDied as exc:
+            self._died(index, "its start", str(exc))
+            return
+        if error is not None:
+            raise WorkerStartError(error)
+        slot.pid, slot.busy = pid, False
+        if not self._first_started and not any(other.busy for other in self._slots):
+            self._first_started = True
+            self.report.startup_seconds = time.perf_counter() - self._created
+
+    def _returned(self, index: int, item: Any, call: Any) -> list[Finished | Died]:
+        slot = self._slots[index]
+        try:
+            result = self.backend.result(call)
+        except WorkItemError as exc:
+            raise WorkItemError(f"{item!r}: {exc}") from None
+        except WorkerDied as exc:
+            attempts = self._attempts[item]
+            given_up = attempts >= self.max_attempts
+            if given_up:
+                self._forget(item)
+                self.report.gave_up.append(item)
+            else:
+                self._queue.appendleft(item)
+            self._died(index, repr(item), str(exc), counts_against_actor=not given_up)
+            return [Died(item, attempts, str(exc), given_up)]
+        slot.busy, slot.deaths_in_a_row = False, 0
+        self._forget(item)
+        return [Finished(item, result)]
+
+    def _died(self, index: int, doing: str, error: str, counts_against_actor: bool = True) -> None:
+        """Count the death and replace the actor; a death that gave its item up is charged to the item."""
+        slot = self._slots[index]
+        self.report.crashes.append(f"worker pid {slot.pid} died on {doing}: {error}")
+        self.report.restarts += 1
+        slot.deaths_in_a_row = slot.deaths_in_a_row + 1 if counts_against_actor else 0
+        if slot.deaths_in_a_row >= self.max_attempts:
+            raise WorkersKeepDying(f"a worker died {slot.deaths_in_a_row} times without finishing an item "
+                                   f"(limit {self.max_attempts}); last: {error}")
+        self.backend.kill(slot.actor)
+        slot.actor, slot.pid, slot.busy = self.make_actor(), None, True
+        self._start(index)
+
+    def _forget(self, item: Any) -> None:
+        del self._arguments[item]
+        del self._attempts[item]
+
+
+
+def run_episodes(pool: ActorPool, workers: int, items: Sequence[Any], on_result: Callable[[Any, Any], None],
+                 payload: Callable[[Any], Any] | None = None, max_ahead: int | None = None) -> PoolReport:
+    """Run every item on a pool of ``workers`` actors until each finished or was given up.
+
+    ``on_result(item, result)`` gets results in completion order; ``payload(item)``, if given, is what
+    the work method receives. ``max_ahead`` bounds how far dispatch runs ahead of the oldest unfinished
+    item, which bounds what a caller that writes results in item order has to buffer.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    window = max_ahead if max_ahead is not None else 4 * workers
+    position = {item: index for index, item in enumerate(items)}
+    unfinished = set(range(len(items)))
+    added = 0
+    pool.grow(min(workers, len(items)))
+    while unfinished:
+        while added < len(items) and added < min(unfinished) + window:
+            pool.add(items[added], None if payload is None else (payload(items[added]),))
+            added += 1
+        pool.dispatch()
+        for event in pool.collect():
+            if isinstance(event, Finished):
+                on_result(event.item, event.result)
+            if isinstance(event, Finished) or event.given_up:
+                unfinished.discard(position[event.item])
+    return pool.report
+
+
+def first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -1,0 +1,193 @@
+"""The actor pool's fault model, and the evaluator on it, with the in-process backend (no Ray).
+
+The same code runs on real Ray actors in test_convert.py (a killed conversion worker) and
+test_evaluator.py (killed env actors); here each rule gets a fast test of its own.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from actors.pool import (
+    ActorPool,
+    InProcessBackend,
+    WorkerDied,
+    WorkersKeepDying,
+    WorkerStartError,
+    WorkItemError,
+    run_episodes,
+)
+from common.contracts import WeightsVersion
+from evaluator.service import EvalConfig, Evaluator, EvaluatorError
+
+
+class Crashes:
+    """How often each item kills the worker that runs it, and how often starts die, over all workers."""
+
+    def __init__(self, items=None, starts=0):
+        self.items = dict(items or {})
+        self.starts = starts
+        self.runs = []
+        self.created = 0
+
+
+class FlakyWorker:
+    """A worker whose process "dies" (raises WorkerDied) as ``crashes`` says."""
+
+    def __init__(self, crashes: Crashes, start_error: str | None = None):
+        self.crashes = crashes
+        self.start_error = start_error
+        crashes.created += 1
+        self.pid = 1000 + crashes.created
+
+    def start(self):
+        if self.crashes.starts > 0:
+            self.crashes.starts -= 1
+            raise WorkerDied("killed while starting")
+        return self.pid, self.start_error
+
+    def run(self, item):
+        self.crashes.runs.append(item)
+        if self.crashes.items.get(item, 0) > 0:
+            self.crashes.items[item] -= 1
+            raise WorkerDied(f"segfault on {item}")
+        if item == "bad":
+            raise ValueError("no such episode")
+        return item * 10
+
+
+def run(items, crashes, workers=2, **pool_options):
+    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=InProcessBackend(), **pool_options)
+    results = {}
+    report = run_episodes(pool, workers, items, results.__setitem__)
+    return results, report
+
+
+def test_every_item_runs_once_and_a_death_reruns_only_its_item():
+    crashes = Crashes(items={3: 1, 5: 2})
+    results, report = run(list(range(8)), crashes)
+    assert results == {item: item * 10 for item in range(8)}
+    assert sorted(crashes.runs) == sorted(list(range(8)) + [3, 5, 5])
+    assert report.restarts == 3 and len(report.crashes) == 3 and not report.gave_up
+    assert "died on 5: segfault on 5" in report.crashes[-1]
+    assert crashes.created == 2 + 3  # each death got a fresh worker
+
+
+def test_an_item_that_kills_every_attempt_is_given_up_and_the_rest_still_run():
+    crashes = Crashes(items={2: 99})
+    results, report = run(list(range(5)), crashes, workers=1, max_attempts=3)
+    assert results == {0: 0, 1: 10, 3: 30, 4: 40}
+    assert report.gave_up == [2] and report.restarts == 3 and crashes.runs.count(2) == 3
+
+
+def test_a_worker_that_keeps_dying_while_starting_fails_the_pool():
+    with pytest.raises(WorkersKeepDying, match="died 3 times without finishing an item"):
+        run([1, 2], Crashes(starts=99), workers=1, max_attempts=3)
+
+
+def test_a_worker_that_died_starting_twice_is_replaced_and_works():
+    results, report = run([1, 2], Crashes(starts=2), workers=1, max_attempts=3)
+    assert results == {1: 10, 2: 20} and report.restarts == 2
+
+
+def test_a_simulator_that_cannot_be_created_is_a_start_error_with_its_reason():
+    pool = ActorPool(lambda: FlakyWorker(Crashes(), start_error="Vulkan: no device"), "run",
+                     backend=InProcessBackend())
+    with pytest.raises(WorkerStartError, match="Vulkan: no device"):
+        run_episodes(pool, 1, [1], lambda item, result: None)
+
+
+def test_an_item_whose_method_raises_is_a_work_item_error_naming_it():
+    with pytest.raises(WorkItemError, match="'bad': ValueError: no such episode"):
+        run([1, "bad"], Crashes())
+
+
+def test_dispatch_runs_no_further_ahead_of_the_oldest_unfinished_item_than_asked():
+    prepared = []
+    finished = []
+
+    def payload(item):
+        prepared.append(item)
+        assert item < (min(set(range(20)) - set(finished)) + 3)
+        return item
+
+    pool = ActorPool(lambda: FlakyWorker(Crashes()), "run", backend=InProcessBackend())
+    run_episodes(pool, 2, list(range(20)), lambda item, result: finished.append(item), payload=payload,
+                 max_ahead=3)
+    assert prepared == list(range(20)) and sorted(finished) == list(range(20))
+
+
+class ScriptedEvalWorker:
+    """An env actor without a simulator: episode ``seed`` succeeds when the seed is even."""
+
+    def __init__(self, crashes: Crashes):
+        self.crashes = crashes
+
+    def start(self):
+        return 1, None
+
+    def run_episode(self, version, weights, seed):
+        if self.crashes.items.get((version, seed), 0) > 0:
+            self.crashes.items[(version, seed)] -= 1
+            raise WorkerDied("killed")
+        return {"seed": seed, "success": seed % 2 == 0, "steps": 3, "return": 1.0, "wall_seconds": 0.01,
+                "version": version}
+
+
+def in_process_evaluator(crashes: Crashes, **config):
+    return Evaluator(EvalConfig(seed_base=10, **config), {"task": "PickCube-v0"}, None,
+                     backend=InProcessBackend(), make_actor=lambda: ScriptedEvalWorker(crashes))
+
+
+def test_evaluator_holds_every_seed_once_per_version_and_counts_deaths_per_version():
+    crashes = Crashes(items={(2, 11): 2})
+    evaluator = in_process_evaluator(crashes, episodes=4, num_actors=2, max_actor_restarts=2)
+    try:
+        evaluator.submit(WeightsVersion(1, 10, 1), {})
+        evaluator.submit(WeightsVersion(2, 20, 1), {})
+        summaries = {summary.version: summary for summary in evaluator.wait(timeout=60)}
+    finally:
+        evaluator.close()
+    assert set(summaries) == {1, 2}
+    for summary in summaries.values():
+        assert sorted(result["seed"] for result in summary.results) == [10, 11, 12, 13]
+        assert summary.successes == 2
+    assert (summaries[1].actor_deaths, summaries[2].actor_deaths, evaluator.total_deaths) == (0, 2, 2)
+
+
+def test_evaluator_fails_clearly_when_a_seed_keeps_killing_its_actor():
+    crashes = Crashes(items={(1, 12): 99})
+    evaluator = in_process_evaluator(crashes, episodes=4, num_actors=1, max_actor_restarts=1)
+    try:
+        evaluator.submit(WeightsVersion(1, 10, 1), {})
+        with pytest.raises(EvaluatorError, match="died 2 times running seed 12 of version 1"):
+            evaluator.wait(timeout=60)
+    finally:
+        evaluator.close()
+    assert evaluator.total_deaths == 2
+
+
+class SlowHistory:
+    """An eval.jsonl appender on a slow disk: the append (with its fsync) takes a while."""
+
+    def __init__(self):
+        self.lines = []
+
+    def append(self, record):
+        time.sleep(0.5)
+        self.lines.append(record)
+
+
+def test_wait_returns_an_evaluation_whose_history_line_is_still_being_written():
+    """The last result of a version arrives while wait() watches; its history line takes 0.5 s. wait()
+    once saw "nothing outstanding, nothing queued" in between and returned without it (a CI failure)."""
+    evaluator = in_process_evaluator(Crashes(), episodes=1, num_actors=1)
+    evaluator._history = SlowHistory()
+    try:
+        evaluator.submit(WeightsVersion(1, 10, 1), {})
+        (summary,) = evaluator.wait(timeout=60)
+    finally:
+        evaluator.close()
+    assert summary.version == 1 and len(evaluator._history.lines) == 1

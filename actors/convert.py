@@ -49,7 +49,7 @@ from common.data.shards import (
 )
 from common.envs import TASKS, EnvConfig, EnvError, make_env, make_raw_env
 
-DEFAULT_CONTROL_MODE = "pd_joint_delta_pos"
+DEFAULT_CONTROL_MODE = EnvConfig.control_mode
 JOINT_TARGET_MODES = ("pd_joint_delta_pos", "pd_joint_target_delta_pos", "pd_joint_vel")
 TWIN_CONVERSIONS = {
     "pd_joint_pos": (
@@ -369,20 +369,16 @@ def source_name(h5_path: Path) -> str:
 def convert(
     demos_path: str | Path,
     out_dir: str | Path,
+    env: EnvConfig,
+    *,
     workers: int = 2,
-    task: str | None = None,
-    n_points: int = 1200,
-    obs_frame: str = "ee",
-    goal_points: int = 0,
-    control_mode: str = DEFAULT_CONTROL_MODE,
-    sim_device: str = "auto",
-    level_dir: str | None = None,
     address: str | None = None,
     transitions_per_shard: int = 4096,
     progress: bool = True,
     on_start: Callable[[int, int], None] | None = None,
 ) -> ConversionSummary:
-    """Convert ``demos_path`` into shards in ``out_dir``; see the module docstring.
+    """Convert ``demos_path`` into shards in ``out_dir``, rendered and controlled as ``env`` says (demos
+    of a task other than ``env.task`` are refused); see the module docstring.
 
     ``on_start(episode_id, worker_pid)`` is called as each episode is handed to a worker.
     Raises DemoError / ShardError / ConfigError / EnvError for bad input, before writing anything.
@@ -390,20 +386,13 @@ def convert(
     started = time.perf_counter()
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
-    if n_points < 1:
-        raise ConfigError(f"--n-points must be at least 1, got {n_points}")
-    if goal_points < 0:
-        raise ConfigError(f"--goal-points must not be negative, got {goal_points}")
     out_dir = Path(out_dir)
-    demos = open_demos(demos_path, expect_env_id=task)
+    demos = open_demos(demos_path, expect_env_id=env.task)
     try:
-        if demos.env_id not in TASKS:
-            raise ConfigError(f"{demos.h5_path}: demos of {demos.env_id}, which this service does not train")
         demos.validate()
-        check_conversion(demos.control_mode, control_mode)
-        env = EnvConfig(task=demos.env_id, control_mode=control_mode, sim_device=sim_device,
-                        n_points=n_points, obs_frame=obs_frame, goal_points=goal_points, level_dir=level_dir,
-                        env_kwargs={k: v for k, v in demos.env_kwargs.items() if k not in _OWN_ENV_KWARGS})
+        check_conversion(demos.control_mode, env.control_mode)
+        env = dataclasses.replace(
+            env, env_kwargs={k: v for k, v in demos.env_kwargs.items() if k not in _OWN_ENV_KWARGS})
         plan = ConversionPlan(env, source_mode=demos.control_mode)
         source = source_name(demos.h5_path)
         writer = resume_writer(out_dir, plan, source, transitions_per_shard)
@@ -528,6 +517,31 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
         writer.close()
 
 
+def add_env_arguments(parser: argparse.ArgumentParser, control_modes: tuple[str, ...] | None = None) -> None:
+    """The flags that say how training clouds are rendered and actions controlled, with EnvConfig's
+    defaults (shared by actors.convert and actors.record)."""
+    defaults = EnvConfig()
+    parser.add_argument("--n-points", type=int, default=defaults.n_points,
+                        help=f"points stored per cloud (default {defaults.n_points}); store more than the "
+                        "policy uses (env.n_points) and the loader draws a fresh subset for every batch")
+    parser.add_argument("--goal-points", type=int, default=defaults.goal_points,
+                        help="points marking the goal position, appended to each cloud on tasks with a "
+                        f"goal_pos (PickCube-v0); default {defaults.goal_points}")
+    parser.add_argument("--frame", default=defaults.obs_frame, choices=["ee", "base", "world"],
+                        help=f"observation frame of the clouds (default {defaults.obs_frame})")
+    parser.add_argument("--control-mode", default=defaults.control_mode, choices=control_modes,
+                        help=f"training control mode (default {defaults.control_mode})")
+    parser.add_argument("--sim-device", default=defaults.sim_device, choices=["auto", "cpu", "cuda"],
+                        help="simulator device (default auto: cuda if usable, else the CPU path)")
+
+
+def env_from_arguments(args: argparse.Namespace, task: str) -> EnvConfig:
+    """The EnvConfig of ``add_env_arguments``' flags for ``task``."""
+    return EnvConfig(task=task, control_mode=args.control_mode, sim_device=args.sim_device,
+                     n_points=args.n_points, obs_frame=args.frame, goal_points=args.goal_points,
+                     level_dir=getattr(args, "level_dir", None))
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m actors.convert",
@@ -542,34 +556,28 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=2, help="parallel workers, one simulator each")
     parser.add_argument("--task", default=None, help="expected env id; demos of another task are refused "
                         "(default: the demo file's env id)")
-    parser.add_argument("--n-points", type=int, default=1200,
-                        help="points stored per cloud (default 1200); store more than the policy uses "
-                        "(env.n_points) and the loader draws a fresh subset for every batch")
-    parser.add_argument("--goal-points", type=int, default=0,
-                        help="points marking the goal position, appended to each cloud on tasks with a "
-                        "goal_pos (PickCube-v0); default 0")
-    parser.add_argument("--frame", default="ee", choices=["ee", "base", "world"],
-                        help="observation frame of the clouds (default ee)")
-    parser.add_argument("--control-mode", default=DEFAULT_CONTROL_MODE,
-                        help=f"training control mode (default {DEFAULT_CONTROL_MODE})")
-    parser.add_argument("--sim-device", default="auto", choices=["auto", "cpu", "cuda"],
-                        help="simulator device (default auto: cuda if usable, else the CPU path)")
+    add_env_arguments(parser)
     parser.add_argument("--level-dir", default=None, help="Pinch/Write level files (default: ManiSkill2's)")
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
     return parser.parse_args(argv)
 
 
+def demo_task(demos_path: str | Path) -> str:
+    """The task the demos were recorded for, refused with a one-line error if this service cannot train it."""
+    demos = open_demos(demos_path)
+    try:
+        if demos.env_id not in TASKS:
+            raise ConfigError(f"{demos.h5_path}: demos of {demos.env_id}, which this service does not train")
+        return demos.env_id
+    finally:
+        demos.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.task is not None and args.task not in TASKS:
-        raise EnvError(f"--task {args.task}: unknown task; valid tasks: {', '.join(TASKS)}")
     try:
-        summary = convert(
-            args.demos, args.out, workers=args.workers, task=args.task, n_points=args.n_points,
-            obs_frame=args.frame, goal_points=args.goal_points, control_mode=args.control_mode,
-            sim_device=args.sim_device,
-            level_dir=args.level_dir, address=args.address,
-        )
+        env = env_from_arguments(args, args.task if args.task is not None else demo_task(args.demos))
+        summary = convert(args.demos, args.out, env, workers=args.workers, address=args.address)
     except (DemoError, ShardError) as exc:
         raise ConfigError(str(exc)) from None
     except WorkItemError as exc:

@@ -24,12 +24,13 @@ import gymnasium as gym
 import numpy as np
 
 from actors.convert import (
-    DEFAULT_CONTROL_MODE,
     JOINT_TARGET_MODES,
     ConversionPlan,
     ConversionSummary,
     ConvertedEpisode,
     StepRecorder,
+    add_env_arguments,
+    env_from_arguments,
     joint_target_conversion,
     print_summary,
     recorded_episode,
@@ -108,38 +109,31 @@ def record_source(task: str, max_steps: int | None, success_hold: int) -> str:
 
 
 def record(
-    task: str,
+    env: EnvConfig,
     out_dir: str | Path,
     episodes: int,
+    *,
     seed: int = 0,
     workers: int = 2,
-    n_points: int = 1200,
-    obs_frame: str = "ee",
-    goal_points: int = 0,
-    control_mode: str = DEFAULT_CONTROL_MODE,
-    sim_device: str = "auto",
     max_steps: int | None = None,
     success_hold: int = SUCCESS_HOLD_STEPS,
     address: str | None = None,
     transitions_per_shard: int = 4096,
     progress: bool = True,
 ) -> ConversionSummary:
-    """Record expert episodes with seeds ``seed .. seed + episodes - 1`` into shards in ``out_dir``.
+    """Record ``env.task``'s expert episodes with seeds ``seed .. seed + episodes - 1`` into shards in
+    ``out_dir``, rendered and controlled as ``env`` says.
 
     Raises ConfigError / ShardError / EnvError for bad input, before writing anything. A rerun with the
     same arguments skips the seeds already recorded.
     """
     started = time.perf_counter()
+    task = env.task
     check_expert_run(task, episodes, workers, seed, max_steps, success_hold)
-    for name, value, least in (("n-points", n_points, 1), ("goal-points", goal_points, 0)):
-        if value < least:
-            raise ConfigError(f"--{name} must be at least {least}, got {value}")
-    if control_mode not in JOINT_TARGET_MODES:
-        raise ConfigError(f"--control-mode {control_mode}: the experts' {SOURCE_CONTROL_MODE} targets record "
-                          f"directly only into {', '.join(JOINT_TARGET_MODES)}; use actors.generate and "
-                          "actors.convert for other modes")
-    env = EnvConfig(task=task, control_mode=control_mode, sim_device=sim_device, n_points=n_points,
-                    obs_frame=obs_frame, goal_points=goal_points)
+    if env.control_mode not in JOINT_TARGET_MODES:
+        raise ConfigError(f"--control-mode {env.control_mode}: the experts' {SOURCE_CONTROL_MODE} targets "
+                          f"record directly only into {', '.join(JOINT_TARGET_MODES)}; use actors.generate "
+                          "and actors.convert for other modes")
     plan = ConversionPlan(env, source_mode=SOURCE_CONTROL_MODE)
     out_dir = Path(out_dir)
     source = record_source(task, max_steps, success_hold)
@@ -173,15 +167,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="first episode's seed; episode k uses seed+k")
     parser.add_argument("--out", required=True, help="output folder for the shards and manifest.json")
     parser.add_argument("--workers", type=int, default=2, help="parallel workers, one simulator each")
-    parser.add_argument("--n-points", type=int, default=1200, help="points stored per cloud (default 1200)")
-    parser.add_argument("--goal-points", type=int, default=0,
-                        help="points marking the goal position on tasks with a goal_pos (PickCube-v0)")
-    parser.add_argument("--frame", default="ee", choices=["ee", "base", "world"],
-                        help="observation frame of the clouds (default ee)")
-    parser.add_argument("--control-mode", default=DEFAULT_CONTROL_MODE, choices=JOINT_TARGET_MODES,
-                        help=f"training control mode (default {DEFAULT_CONTROL_MODE})")
-    parser.add_argument("--sim-device", default="auto", choices=["auto", "cpu", "cuda"],
-                        help="simulator device (default auto: cuda if usable, else the CPU path)")
+    add_env_arguments(parser, control_modes=JOINT_TARGET_MODES)
     parser.add_argument("--max-steps", type=int, default=None,
                         help="cut episodes after this many expert steps (default: the task's time limit)")
     parser.add_argument("--success-hold", type=int, default=SUCCESS_HOLD_STEPS,
@@ -194,12 +180,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        summary = record(
-            args.task, args.out, args.episodes, seed=args.seed, workers=args.workers, n_points=args.n_points,
-            obs_frame=args.frame, goal_points=args.goal_points, control_mode=args.control_mode,
-            sim_device=args.sim_device, max_steps=args.max_steps, success_hold=args.success_hold,
-            address=args.address,
-        )
+        summary = record(env_from_arguments(args, args.task), args.out, args.episodes, seed=args.seed,
+                         workers=args.workers, max_steps=args.max_steps, success_hold=args.success_hold,
+                         address=args.address)
     except WorkItemError as exc:
         print(f"error: recording of seed {exc}; nothing kept for it, rerun to resume", file=sys.stderr)
         return 1

@@ -29,6 +29,7 @@ def main() -> None:
 
     from actors import generate
     from actors.convert import convert
+    from common.envs import EnvConfig
 
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
@@ -40,9 +41,10 @@ def main() -> None:
                 if code != 0:
                     raise SystemExit("expert demo generation failed")
             rows = []
+            env = EnvConfig(task=TASK, sim_device="cpu")
             for workers in (1, 2):
-                summary = convert(demos, Path(scratch) / f"shards-{workers}", workers=workers, task=TASK,
-                                  sim_device="cpu", progress=False)
+                summary = convert(demos, Path(scratch) / f"shards-{workers}", env, workers=workers,
+                                  progress=False)
                 rows.append((workers, summary))
     finally:
         ray.shutdown()

@@ -34,10 +34,10 @@ def main() -> None:
     from actors import generate
     from actors.convert import convert
     from actors.record import record
+    from common.envs import EnvConfig
 
     goal_points = args.goal_points if args.task == "PickCube-v0" else 0
-    shard_settings = {"n_points": args.n_points, "goal_points": goal_points, "sim_device": "cpu",
-                      "progress": False}
+    env = EnvConfig(task=args.task, n_points=args.n_points, goal_points=goal_points, sim_device="cpu")
     ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
     two_pass, one_pass = [], []
     try:
@@ -47,8 +47,8 @@ def main() -> None:
                 for path in ("direct", "pipeline") if index % 2 else ("pipeline", "direct"):
                     started = time.perf_counter()
                     if path == "direct":
-                        summary = record(args.task, root / "recorded", args.episodes, seed=args.seed,
-                                         workers=args.workers, **shard_settings)
+                        summary = record(env, root / "recorded", args.episodes, seed=args.seed,
+                                         workers=args.workers, progress=False)
                         one_pass.append((time.perf_counter() - started, summary.n_transitions))
                         continue
                     code = generate.main(["--task", args.task, "--episodes", str(args.episodes),
@@ -57,8 +57,8 @@ def main() -> None:
                     if code != 0:
                         raise SystemExit("expert demo generation failed")
                     generated = time.perf_counter() - started
-                    summary = convert(root / "demos" / "trajectory.h5", root / "converted",
-                                      workers=args.workers, task=args.task, **shard_settings)
+                    summary = convert(root / "demos" / "trajectory.h5", root / "converted", env,
+                                      workers=args.workers, progress=False)
                     two_pass.append((time.perf_counter() - started, generated, summary.n_transitions))
     finally:
         ray.shutdown()

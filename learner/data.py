@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -68,9 +68,8 @@ def make_shards(recipe: ShardRecipe, workers: int, ray_address: str | None) -> N
                                "episode, so there is nothing to train on")
         print(f"[learner] expert success {report['n_success']}/{report['n_episodes']}", flush=True)
     print(f"[learner] converting {recipe.demos} into shards at {recipe.shard_dir}", flush=True)
-    summary = convert(recipe.demos, recipe.shard_dir, workers=workers, task=env.task,
-                      n_points=recipe.stored_points, obs_frame=env.obs_frame, goal_points=env.goal_points,
-                      control_mode=env.control_mode, sim_device=env.sim_device, address=ray_address)
+    summary = convert(recipe.demos, recipe.shard_dir, replace(env, n_points=recipe.stored_points),
+                      workers=workers, address=ray_address)
     print_summary(summary)
     if summary.lost_episodes:
         raise RuntimeError(f"converting {recipe.demos} lost episodes {summary.lost_episodes}; rerun to "

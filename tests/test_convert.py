@@ -33,8 +33,11 @@ def generate_demos(out: Path, task: str, episodes: int, seed: int, *extra: str) 
     return out / "trajectory.h5"
 
 
+PICK_ENV = EnvConfig(task="PickCube-v0", sim_device="cpu")
+
+
 def convert_pick(demos: Path, out: Path, **kwargs):
-    return convert(demos, out, workers=2, task="PickCube-v0", sim_device="cpu", progress=False, **kwargs)
+    return convert(demos, out, PICK_ENV, workers=2, progress=False, **kwargs)
 
 
 def shard_digests(root: Path) -> list[tuple[str, str, int]]:
@@ -139,11 +142,11 @@ def test_interrupted_conversion_resumes_where_it_stopped(pick_demos: Path, pick_
 
     out = tmp_path / "shards"
     with pytest.raises(RuntimeError, match="interrupted"):
-        convert(pick_demos, out, workers=1, sim_device="cpu", progress=False, transitions_per_shard=1,
+        convert(pick_demos, out, PICK_ENV, workers=1, progress=False, transitions_per_shard=1,
                 on_start=interrupt_at_episode_one)
     partial = open_dataset(out, allow_incomplete=True)
     assert not partial.complete and partial.episode_ids == [0]
-    summary = convert(pick_demos, out, workers=1, sim_device="cpu", progress=False, transitions_per_shard=1)
+    summary = convert(pick_demos, out, PICK_ENV, workers=1, progress=False, transitions_per_shard=1)
     assert (summary.n_skipped, summary.n_converted) == (1, 1)
     resumed, clean = open_dataset(out), open_dataset(pick_shards)
     for mine, reference in zip(resumed.episodes(), clean.episodes(), strict=True):
@@ -251,7 +254,8 @@ def test_fill_expert_demo_converts_from_its_initial_state(ray_cluster, tmp_path:
         group = h5["traj_0"]
         assert set(group) >= {"actions", "success", "env_init_state"} and "env_states" not in group
         assert group["actions"].shape == (record["elapsed_steps"], 7)
-    summary = convert(demos, tmp_path / "shards", workers=2, task="Fill-v0", sim_device="cpu", progress=False)
+    summary = convert(demos, tmp_path / "shards", EnvConfig(task="Fill-v0", sim_device="cpu"), workers=2,
+                      progress=False)
     assert (summary.n_converted, summary.n_excluded, summary.n_clipped_steps) == (1, 0, 0)
     check_against_source(demos, tmp_path / "shards", arm_joints=7)
 

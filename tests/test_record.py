@@ -16,14 +16,14 @@ from actors.record import record
 from common.cli import run_cli
 from common.data.loader import LoaderConfig, ShardBatchSource
 from common.data.shards import MANIFEST_NAME, open_dataset
+from common.envs import EnvConfig
 
 SEEDS = (20, 21)
-SETTINGS = {"n_points": 256, "goal_points": 50, "sim_device": "cpu"}
+PICK_ENV = EnvConfig(task="PickCube-v0", n_points=256, goal_points=50, sim_device="cpu")
 
 
 def record_pick(out: Path, episodes: int, seed: int, **kwargs):
-    settings = {**SETTINGS, **kwargs}
-    return record("PickCube-v0", out, episodes, seed=seed, workers=2, progress=False, **settings)
+    return record(PICK_ENV, out, episodes, seed=seed, workers=2, progress=False, **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def recorded(ray_cluster, tmp_path_factory) -> Path:
 def converted(ray_cluster, tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("generated")
     demos = generate_demos(root / "demos", "PickCube-v0", len(SEEDS), SEEDS[0])
-    summary = convert(demos, root / "shards", workers=2, task="PickCube-v0", progress=False, **SETTINGS)
+    summary = convert(demos, root / "shards", PICK_ENV, workers=2, progress=False)
     assert summary.n_converted == 2
     return root / "shards"
 

@@ -87,10 +87,8 @@ class Run:
         self.started = time.perf_counter()
         self.config = config
         self.files = RunFiles(run_dir)
-        self.run_dir = self.files.root
-        self.checkpoints = self.files.checkpoints
-        self.checkpoints.mkdir(parents=True, exist_ok=True)
-        for folder in (self.run_dir, self.checkpoints):
+        self.files.checkpoints.mkdir(parents=True, exist_ok=True)
+        for folder in (self.files.root, self.files.checkpoints):
             for stale in sweep_temp_files(folder):
                 logger.warning("removed %s, left by a write that a kill interrupted", stale)
         self._to_numpy = state_dict_to_numpy
@@ -133,8 +131,9 @@ class Run:
                       if r["decision"]["action"] == "switch_to_stage_two")
         decision = Decision.from_dict(record["decision"])
         if not self.files.version(decision.reload_version).is_file():
-            raise ConfigError(f"--resume {self.run_dir}: the controller switched to stage two from version "
-                              f"{decision.reload_version}, whose checkpoint is gone; the run cannot continue")
+            raise ConfigError(f"--resume {self.files.root}: the controller switched to stage two from "
+                              f"version {decision.reload_version}, whose checkpoint is gone; the run cannot "
+                              "continue")
         logger.warning("the run stopped between the switch decision and stage two; switching now")
         self.switch_to_stage_two(decision)
 
@@ -156,9 +155,6 @@ class Run:
                "wall_seconds": time.perf_counter() - self.started}
         return {key: self.earlier_timing.get(key, 0.0) + value for key, value in now.items()}
 
-    def version_path(self, version: int) -> Path:
-        return self.files.version(version)
-
     def observed_versions(self) -> set[int]:
         return {record["result"]["version"] for record in self.controller.history}
 
@@ -177,10 +173,10 @@ class Run:
                 continue
             if version in finished:
                 self._held[version] = finished[version]
-            elif self.version_path(version).is_file():
+            elif self.files.version(version).is_file():
                 from common.checkpoint import load_checkpoint
 
-                payload = load_checkpoint(self.version_path(version))
+                payload = load_checkpoint(self.files.version(version))
                 self.evaluator.submit(WeightsVersion(version, payload["step"], payload["stage"]),
                                       self._to_numpy(payload["model"]))
                 logger.info("resubmitted version %d for evaluation", version)
@@ -193,7 +189,7 @@ class Run:
             return
         self.state.version += 1
         weights = WeightsVersion(self.state.version, self.trainer.step, self.trainer.stage)
-        self.trainer.save(self.version_path(weights.version))
+        self.trainer.save(self.files.version(weights.version))
         self.state.submitted.append(weights.version)
         self.state.last_submitted_step = self.trainer.step
         self.save_state()
@@ -243,7 +239,7 @@ class Run:
         metrics.CONTROLLER_DECISIONS.labels(decision.action, decision.trigger.value).inc()
 
     def switch_to_stage_two(self, decision: Decision) -> None:
-        self.trainer.load_weights(self.version_path(decision.reload_version),
+        self.trainer.load_weights(self.files.version(decision.reload_version),
                                   optimizer=not decision.reset_optimizer)
         self.trainer.set_stage(2, decision.batch_size, decision.updates_per_round, decision.reset_optimizer)
         self.state.stage_two_start = self.trainer.step
@@ -264,7 +260,7 @@ class Run:
         observed = self.observed_versions()
         for version in self.state.submitted:
             if version != best and version in observed:
-                self.version_path(version).unlink(missing_ok=True)
+                self.files.version(version).unlink(missing_ok=True)
 
     def export_round(self, stats) -> None:
         from common import metrics
@@ -336,9 +332,9 @@ class Run:
     def finish(self) -> dict[str, Any]:
         best = self.controller.best
         best_path = None
-        if best is not None and self.version_path(best.version).is_file():
+        if best is not None and self.files.version(best.version).is_file():
             best_path = self.files.best
-            write_atomically(best_path, self.version_path(best.version).read_bytes())
+            write_atomically(best_path, self.files.version(best.version).read_bytes())
         history = self.controller.history
         switch = next((r for r in history if r["decision"]["action"] == "switch_to_stage_two"), None)
         self.save_state()
@@ -352,7 +348,7 @@ class Run:
             "stopped_by_signal": self.stop_signal,
             "best": dataclasses.asdict(best) if best else None,
             "best_success_rate": best.success_rate if best else None,
-            "best_checkpoint": str(best_path.relative_to(self.run_dir)) if best_path else None,
+            "best_checkpoint": str(best_path.relative_to(self.files.root)) if best_path else None,
             "stage_switch": {"at_version": switch["result"]["version"], "at_step": switch["result"]["step"],
                              "reason": switch["decision"]["reason"]} if switch else None,
             "evaluations": len(history),

@@ -148,8 +148,8 @@ def test_the_run_trains_to_its_step_budget_and_waits_for_the_last_evaluation(tmp
     assert [(v.version, v.step) for v in evaluator.submitted] == [(1, 4), (2, 6)]
     assert observed(run) == [1, 2]
     assert summary["steps"] == 6 and summary["evaluations"] == len(evaluator.submitted)
-    assert len(read_jsonl(RunFiles(run.run_dir).train_log)) == 3
-    assert RunFiles(run.run_dir).best.is_file()
+    assert len(read_jsonl(run.files.train_log)) == 3
+    assert run.files.best.is_file()
 
 
 def test_a_forced_switch_reloads_the_chosen_version_and_scales_the_batch(tmp_path):
@@ -166,7 +166,7 @@ def test_a_forced_switch_reloads_the_chosen_version_and_scales_the_batch(tmp_pat
     assert run.trainer.step == 8  # four stage-two steps after the switch at step 4
     stage_two = [v for v in evaluator.submitted if v.stage == 2]
     assert stage_two and all(v.step > 4 for v in stage_two)
-    assert load_checkpoint(RunFiles(run.run_dir).latest)["stage"] == 2
+    assert load_checkpoint(run.files.latest)["stage"] == 2
 
 
 def test_resume_feeds_finished_evaluations_and_resubmits_lost_ones(tmp_path):
@@ -174,7 +174,7 @@ def test_resume_feeds_finished_evaluations_and_resubmits_lost_ones(tmp_path):
     for _ in range(2):
         run.trainer.train_round()
         run.submit_evaluation(force=True)
-    run.trainer.save(RunFiles(run.run_dir).latest)
+    run.trainer.save(run.files.latest)
     evaluator.release(1)
     evaluator.poll()  # version 1 finished and was logged, but the driver died before observing it
     run.save_state()
@@ -193,24 +193,24 @@ def test_resume_redoes_a_switch_that_a_kill_interrupted(tmp_path):
     config = config_with("controller.force_switch_at_eval=1")
     run, _ = start(tmp_path, config, hold=True)
     run.trainer.train_round()
-    run.trainer.save(run.version_path(1))
+    run.trainer.save(run.files.version(1))
     run.state.submitted = [1]
     decision = run.controller.observe(Evaluation(
         version=1, step=run.trainer.step, stage=1, successes=1, episodes=3, success_rate=1 / 3, ci_low=0.0,
         ci_high=1.0, wall_seconds=1.0, episodes_per_second=3.0, actor_deaths=0).result())
     assert decision.action == "switch_to_stage_two"
     run.trainer.train_round()  # what the killed driver did: stage one went on, and latest.pt with it
-    run.trainer.save(RunFiles(run.run_dir).latest)
+    run.trainer.save(run.files.latest)
     run.save_state()
     run.close()
 
     resumed, _ = start(tmp_path, config, resume=True, hold=True)
     assert resumed.trainer.stage == 2 and resumed.trainer.batch_size == decision.batch_size
     assert resumed.trainer.step == 4  # the run's step stands; only the weights go back
-    reloaded = load_checkpoint(resumed.version_path(1))["model"]
+    reloaded = load_checkpoint(resumed.files.version(1))["model"]
     for name, value in resumed.trainer.policy.state_dict().items():
         assert torch.equal(value, reloaded[name]), name
-    assert load_checkpoint(RunFiles(resumed.run_dir).latest)["stage"] == 2
+    assert load_checkpoint(resumed.files.latest)["stage"] == 2
 
 
 def test_the_run_state_round_trips_and_refuses_a_damaged_file(tmp_path):

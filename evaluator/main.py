@@ -80,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     from actors.ray_work import connect_ray
     from common.checkpoint import load_checkpoint
     from common.contracts import PolicySpec, WeightsVersion
+    from common.progress import CountProgress
     from evaluator.service import EvalConfig, Evaluator
     from evaluator.stats import format_mean_std, format_table
 
@@ -103,9 +104,15 @@ def main(argv: list[str] | None = None) -> int:
                 job += 1
                 weights = state_dict_to_numpy(payload["model"])
                 evaluator.submit(WeightsVersion(job, payload["step"], payload["stage"]), weights, seeds=seeds)
-        summaries = sorted(evaluator.wait(), key=lambda summary: summary.version)
+        progress = CountProgress(job * args.episodes, f"[evaluator] {env.task}", "episode")
+        try:
+            finished = evaluator.wait(on_progress=progress.update)
+            progress.update(evaluator.episodes_finished)
+        finally:
+            progress.close()
     finally:
         evaluator.close()
+    summaries = sorted(finished, key=lambda summary: summary.version)
     rates = [summary.success_rate for summary in summaries]
     label = args.label or payloads[0]["policy_config"]["backbone"]
     for index, summary in enumerate(summaries):

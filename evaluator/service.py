@@ -104,6 +104,7 @@ class Evaluator:
         self._finished: queue.Queue[Evaluation] = queue.Queue()
         self._failure: BaseException | None = None
         self._reported_crashes = 0
+        self.episodes_finished = 0
         self._stop = threading.Event()
         self.grow(config.num_actors)
         self._thread = threading.Thread(target=self._run, name="evaluator", daemon=True)
@@ -168,12 +169,16 @@ class Evaluator:
         with self._lock:
             return len(self._pending)
 
-    def wait(self, timeout: float | None = None) -> list[Evaluation]:
-        """Block until every submitted evaluation finished (or ``timeout`` seconds passed)."""
+    def wait(self, timeout: float | None = None,
+             on_progress: Callable[[int], None] | None = None) -> list[Evaluation]:
+        """Block until every submitted evaluation finished (or ``timeout`` seconds passed);
+        ``on_progress(episodes finished so far)`` is called while it waits."""
         deadline = None if timeout is None else time.monotonic() + timeout
         done = []
         while self.outstanding() or not self._finished.empty():
             done.extend(self.poll())
+            if on_progress is not None:
+                on_progress(self.episodes_finished)
             if deadline is not None and time.monotonic() > deadline:
                 break
             time.sleep(0.05)
@@ -235,6 +240,7 @@ class Evaluator:
         metrics.EVAL_EPISODES.inc()
         metrics.EPISODE_WALL_SECONDS.observe(result["wall_seconds"])
         with self._lock:
+            self.episodes_finished += 1
             job = self._pending[version]
             job.results[seed] = result
             if len(job.results) < len(job.seeds):

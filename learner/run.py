@@ -36,6 +36,7 @@ from common.jsonl import JsonlAppender, read_jsonl
 from common.run_files import RunFiles, RunState
 from learner.config import RunConfig
 from learner.controller import Controller, Decision
+from learner.progress import RoundProgress
 
 logger = logging.getLogger("learner")
 
@@ -114,6 +115,7 @@ class Run:
         self.training_seconds = 0.0
         self.metrics_endpoint: str | None = None
         self.stop_signal: str | None = None
+        self.progress = RoundProgress()
         self.earlier_timing: dict[str, float] = dict(self.state.timing)
         self.state.sessions += 1
         if resume:
@@ -140,7 +142,8 @@ class Run:
     def request_stop(self, signum: int, _frame) -> None:
         """First Ctrl-C / SIGTERM: stop after the current round; a second one interrupts at once."""
         self.stop_signal = signal.Signals(signum).name
-        print(f"[learner] {self.stop_signal}: stopping after this round (again to interrupt now)", flush=True)
+        self.progress.message(f"[learner] {self.stop_signal}: stopping after this round (again to interrupt "
+                              "now)")
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
@@ -219,9 +222,10 @@ class Run:
             decision = self.controller.observe(evaluation.result())
             observed.add(version)
             self.export_evaluation(evaluation, decision)
-            print(f"[learner] eval v{version} step {evaluation.step} stage {evaluation.stage}: success "
-                  f"{evaluation.success_rate:.2f} [{evaluation.ci_low:.2f}, {evaluation.ci_high:.2f}] -> "
-                  f"{decision.action}: {decision.reason}", flush=True)
+            self.progress.message(
+                f"[learner] eval v{version} step {evaluation.step} stage {evaluation.stage}: success "
+                f"{evaluation.success_rate:.2f} [{evaluation.ci_low:.2f}, {evaluation.ci_high:.2f}] -> "
+                f"{decision.action}: {decision.reason}")
             if decision.action == "switch_to_stage_two":
                 self.switch_to_stage_two(decision)
         self.prune_checkpoints()
@@ -251,8 +255,8 @@ class Run:
         metrics.UPDATES_PER_ROUND.set(decision.updates_per_round)
         self.trainer.save(self.files.latest)
         self.save_state()
-        print(f"[learner] stage two from v{decision.reload_version}: batch {decision.batch_size}, "
-              f"updates/round {decision.updates_per_round}", flush=True)
+        self.progress.message(f"[learner] stage two from v{decision.reload_version}: batch "
+                              f"{decision.batch_size}, updates/round {decision.updates_per_round}")
 
     def prune_checkpoints(self) -> None:
         """Keep the best version, the versions still to be observed, and nothing else."""
@@ -278,15 +282,20 @@ class Run:
         self._loader_wait_exported = wait
         metrics.PENDING_EVALUATIONS.set(self.evaluator.outstanding())
 
-    def budget_reached(self) -> bool:
-        """The current stage has used its steps (run.max_steps caps both stages together)."""
-        step, limits = self.trainer.step, self.config.controller
-        if step >= self.config.run.max_steps:
-            return True
+    def stage_step_limit(self) -> int:
+        """The step at which the current stage ends at the latest (run.max_steps caps both stages)."""
+        limits, ceiling = self.config.controller, self.config.run.max_steps
         if self.trainer.stage == 1:
-            return limits.stage_one_max_steps is not None and step >= limits.stage_one_max_steps
-        start = self.state.stage_two_start if self.state.stage_two_start is not None else step
-        return limits.stage_two_max_steps is not None and step >= start + limits.stage_two_max_steps
+            budget = limits.stage_one_max_steps
+            return ceiling if budget is None else min(ceiling, budget)
+        if limits.stage_two_max_steps is None:
+            return ceiling
+        start = self.state.stage_two_start if self.state.stage_two_start is not None else self.trainer.step
+        return min(ceiling, start + limits.stage_two_max_steps)
+
+    def budget_reached(self) -> bool:
+        """The current stage has used its steps."""
+        return self.trainer.step >= self.stage_step_limit()
 
     def train(self) -> None:
         """Train until the controller stops the run or the budget is used and every evaluation is in.
@@ -307,9 +316,7 @@ class Run:
             stats = self.trainer.train_round()
             self.rounds_log.append(dataclasses.asdict(stats))
             self.export_round(stats)
-            val = f"{stats.validation_loss:.4f}" if stats.validation_loss is not None else "n/a"
-            print(f"[learner] step {stats.step} stage {stats.stage}: train loss {stats.train_loss:.4f}, "
-                  f"val loss {val}, {stats.samples_per_second:.0f} samples/s", flush=True)
+            self.progress.round(stats, self.stage_step_limit())
             self.state.rounds += 1
             if self.state.rounds % self.config.eval.eval_every == 0:
                 self.submit_evaluation()
@@ -321,6 +328,7 @@ class Run:
             self._count_eval_wait(time.perf_counter() - observing)
             self.training_seconds += time.perf_counter() - iteration_started
         self.observe_finished()
+        self.progress.close()
 
     @staticmethod
     def stall_fraction(timing: dict[str, float]) -> float | None:

@@ -252,7 +252,7 @@ class Trainer:
             samples_per_second=self.updates_per_round * self.batch_size / seconds,
             seconds=seconds,
         )
-        logger.info("round %s", stats)
+        logger.debug("round %s", stats)
         return stats
 
     @torch.no_grad()

@@ -191,3 +191,23 @@ def test_wait_returns_an_evaluation_whose_history_line_is_still_being_written():
     finally:
         evaluator.close()
     assert summary.version == 1 and len(evaluator._history.lines) == 1
+
+
+def test_evaluator_reports_progress_while_it_waits_and_in_a_log_at_most_every_tenth():
+    from io import StringIO
+
+    from common.progress import CountProgress
+
+    evaluator = in_process_evaluator(Crashes(), episodes=20, num_actors=2)
+    log = StringIO()
+    progress = CountProgress(20, "[evaluator] PickCube-v0", "episode", stream=log, terminal=False)
+    seen = []
+    try:
+        evaluator.submit(WeightsVersion(1, 10, 1), {})
+        evaluator.wait(timeout=60, on_progress=lambda done: (seen.append(done), progress.update(done)))
+        progress.update(evaluator.episodes_finished)
+    finally:
+        evaluator.close()
+    lines = log.getvalue().splitlines()
+    assert evaluator.episodes_finished == 20 and seen == sorted(seen)
+    assert 1 <= len(lines) <= 10 and lines[-1].startswith("[evaluator] PickCube-v0: 20/20 episodes")

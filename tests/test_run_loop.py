@@ -235,3 +235,36 @@ def test_resume_of_a_run_with_a_damaged_config_is_one_line_and_exit_2(tmp_path, 
     assert run_cli(learner_main.main, ["--resume", str(tmp_path)]) == 2
     error = capsys.readouterr().err.strip()
     assert error.startswith("error: ") and "config.json is damaged" in error and len(error.splitlines()) == 1
+
+
+def test_a_round_is_one_plain_line_with_the_stage_budget_and_an_eta_in_a_log():
+    from io import StringIO
+
+    from learner.progress import RoundProgress
+    from learner.trainer import RoundStats
+
+    log = StringIO()
+    progress = RoundProgress(log, terminal=False)
+    progress.round(RoundStats(100, 1, 64, 100, 0.5, 0.25, 640.0, seconds=10.0), limit=1000)
+    progress.message("[learner] eval v1 step 100 stage 1: success 0.00")
+    line = progress.round(RoundStats(200, 1, 64, 100, 0.4, None, 640.0, seconds=10.0), limit=1000)
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 3 and lines[2] == line
+    assert line.startswith("[learner] step 200/1000 stage 1: train loss 0.4000, val loss n/a, 640 samples/s")
+    minutes, seconds = line.split("ETA ")[1].split()[0].split(":")
+    assert 0 < int(minutes) * 60 + int(seconds) < 24 * 3600
+
+
+def test_on_a_terminal_a_round_redraws_one_bar_over_the_stage_budget():
+    from io import StringIO
+
+    from learner.progress import RoundProgress
+    from learner.trainer import RoundStats
+
+    screen = StringIO()
+    progress = RoundProgress(screen, terminal=True)
+    progress.round(RoundStats(100, 1, 64, 100, 0.5, 0.25, 640.0, seconds=10.0), limit=1000)
+    shown = progress.round(RoundStats(300, 1, 64, 100, 0.4, 0.2, 640.0, seconds=10.0), limit=1000)
+    progress.close()
+    assert "300/1000" in shown and "train loss 0.4000" in shown
+    assert "\n" not in screen.getvalue().rstrip("\n")  # redrawn in place, one line

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,9 +98,22 @@ def make_raw_env(config: EnvConfig, **overrides: Any) -> gym.Env:
     elif device == "cpu":
         cpu_path.configure_rendering()
     cpu_path.check_vulkan()
+    quiet_headless_renderer()
     import mani_skill2.envs  # noqa: F401  (registers the env ids)
 
     return gym.make(config.task, **kwargs)
+
+
+def quiet_headless_renderer() -> None:
+    """Without a display SAPIEN's renderer logs "GLFW error: X11: The DISPLAY environment variable is
+    missing" and "Continue without GLFW" for every env it makes: to a new user they read as failures, and
+    they say nothing, since rendering is offscreen and ``check_vulkan`` has just shown that it works
+    (with the renderer's full output, should it not). Headless, only its critical messages are kept."""
+    if os.environ.get("DISPLAY"):
+        return
+    import sapien.core as sapien
+
+    sapien.VulkanRenderer.set_log_level("critical")
 
 
 class ProcessedEnv(gym.Wrapper):

@@ -1,0 +1,51 @@
+"""Progress of long work for a person watching: a bar on a terminal, plain lines with an ETA in a log.
+
+A redrawn bar written to a file (``tee``, ``ray job logs``) turns into carriage-return noise, so off a
+terminal the same numbers are printed as ordinary lines, at most one per tenth of the work.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+
+def format_duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}:{rest // 60:02d}:{rest % 60:02d}" if hours else f"{rest // 60}:{rest % 60:02d}"
+
+
+class CountProgress:
+    """``done`` of ``total`` items (episodes, say), shown as ``label``."""
+
+    def __init__(self, total: int, label: str, unit: str, stream: TextIO | None = None,
+                 terminal: bool | None = None):
+        self.total, self.label, self.unit = total, label, unit
+        self.stream = stream if stream is not None else sys.stderr
+        self.terminal = self.stream.isatty() if terminal is None else terminal
+        self.started = time.perf_counter()
+        self._shown = 0
+        self._bar = None
+        if self.terminal:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=label, unit=unit, file=self.stream, dynamic_ncols=True)
+
+    def update(self, done: int) -> None:
+        if self._bar is not None:
+            self._bar.update(done - self._bar.n)
+            return
+        step = max(1, self.total // 10)
+        if done - self._shown < step and not (done == self.total and done > self._shown):
+            return
+        self._shown = done
+        elapsed = time.perf_counter() - self.started
+        eta = format_duration(elapsed / done * (self.total - done)) if done else "unknown"
+        print(f"{self.label}: {done}/{self.total} {self.unit}s, {format_duration(elapsed)} elapsed, "
+              f"ETA {eta}", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()

@@ -56,6 +56,18 @@ else
   log "system packages already installed"
 fi
 
+# Debian's prometheus package enables a service of its own that listens on every interface without auth;
+# the project starts Prometheus itself, bound to 127.0.0.1 (deploy/README.md), so that one is disabled.
+if [ -e /lib/systemd/system/prometheus.service ] && command -v systemctl >/dev/null \
+    && [ "$(systemctl is-enabled prometheus.service 2>/dev/null)" = enabled ]; then
+  if [ -d /run/systemd/system ]; then
+    systemctl disable --now prometheus.service
+  else
+    systemctl disable prometheus.service  # edits the unit links; no running systemd needed
+  fi
+  log "disabled Debian's prometheus service (0.0.0.0:9090, no auth)"
+fi
+
 command -v "$PYTHON" >/dev/null || PYTHON=python3
 "$PYTHON" -c 'import sys; assert sys.version_info[:2] == (3, 11)' \
   || die "Python 3.11 is required ($PYTHON is $("$PYTHON" --version 2>&1))"

@@ -71,7 +71,16 @@ def test_cluster_launcher_yaml_validates_against_rays_schema():
     assert "127.0.0.1:9090" in head_start
 
 
-# KubeRay
+def test_prometheus_keeps_its_database_off_the_shared_file_system():
+    """Prometheus does not support NFS; the launcher mounts the share at /data in the container."""
+    config = yaml.safe_load((DEPLOY / "cluster" / "ray-cluster.yaml").read_text())
+    options = config["docker"]["run_options"]
+    volumes = [option.split()[1] for option in options if option.startswith("--volume")]
+    shared = [path for volume in volumes for path in volume.split(":")]
+    assert "/data" in shared
+    readme = (DEPLOY / "README.md").read_text()
+    paths = re.findall(r"--storage\.tsdb\.path=(\S+)", " ".join(config["head_start_ray_commands"]) + readme)
+    assert paths and all(not path.startswith(tuple(shared)) for path in paths), paths
 
 
 def test_raycluster_has_head_cpu_and_gpu_worker_groups_and_token_auth():
@@ -118,7 +127,71 @@ def test_rayjob_runs_the_learner_on_the_same_cluster_with_a_valid_config():
     assert config.data.shards.startswith("/data/") and config.run.out_dir.startswith("/data/")
     assert config.eval.actor_num_gpus == 1 and config.metrics.host == "0.0.0.0"
     runtime_env = yaml.safe_load(job["spec"]["runtimeEnvYAML"])
-    assert {".git", ".venv", "data", "runs"} <= set(runtime_env["excludes"])
+    assert runtime_env["excludes"] == runtime_env_excludes()
+
+
+def runtime_env_excludes() -> list[str]:
+    return yaml.safe_load((REPO / "configs/ray_runtime_env.yaml").read_text())["excludes"]
+
+
+def pod_templates(cluster_spec: dict) -> list[dict]:
+    groups = [cluster_spec["headGroupSpec"], *cluster_spec["workerGroupSpecs"]]
+    return [group["template"] for group in groups]
+
+
+def test_monitors_select_every_pod_also_of_a_rayjobs_generated_cluster_and_pods_have_shm():
+    documents = kuberay_documents()
+    specs = [ray_cluster()["spec"], documents["RayJob/gp2e-fill"]["spec"]["rayClusterSpec"]]
+    ray_selector = documents["PodMonitor/gp2e-ray"]["spec"]["selector"]["matchLabels"]
+    learner_selector = documents["PodMonitor/gp2e-learner"]["spec"]["selector"]["matchLabels"]
+    assert not any(key == "ray.io/cluster" for key in {**ray_selector, **learner_selector})
+    for spec in specs:
+        for template in pod_templates(spec):
+            assert ray_selector.items() <= template["metadata"]["labels"].items()
+            mounts = {mount["mountPath"] for mount in template["spec"]["containers"][0]["volumeMounts"]}
+            volumes = {volume["name"]: volume for volume in template["spec"]["volumes"]}
+            assert "/dev/shm" in mounts and volumes["dshm"]["emptyDir"]["medium"] == "Memory"
+        # KubeRay adds ray.io/node-type itself; the learner's monitor adds only that to the pod label.
+        assert set(learner_selector) - set(ray_selector) == {"ray.io/node-type"}
+    for name in ("PodMonitor/gp2e-ray", "PodMonitor/gp2e-learner"):
+        assert documents[name]["metadata"]["labels"]["release"] == "kube-prometheus-stack"
+
+
+def job_package_names(root: Path, excludes: list[str], include_gitignore: bool, out: Path) -> set[str]:
+    """The files of the package Ray builds from ``root`` for a job (Ray's own packaging code)."""
+    import zipfile
+
+    from ray._private.runtime_env.packaging import create_package
+
+    create_package(str(root), out, include_gitignore=include_gitignore, excludes=excludes)
+    with zipfile.ZipFile(out) as package:
+        return {name for name in package.namelist() if not name.endswith("/")}
+
+
+def test_job_package_holds_every_project_module_and_never_the_token_or_data(tmp_path):
+    tracked = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True)
+    root = tmp_path / "app"
+    for name in tracked.stdout.splitlines():
+        if (REPO / name).is_file():
+            (root / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(REPO / name, root / name)
+    local = ["deploy/prometheus/ray_auth_token", "data/Fill-v0/demos/trajectory.h5", "runs/a/latest.pt",
+             ".venv/lib/site.py", "common/__pycache__/x.cpython-311.pyc"]
+    for name in local:
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text("local")
+    modules = {name for name in tracked.stdout.splitlines()
+               if name.endswith((".py", ".toml")) and not name.startswith("tests/")}
+    assert "common/data/shards.py" in modules
+    job = kuberay_documents()["RayJob/gp2e-fill"]
+    excludes = {"rayjob.yaml": yaml.safe_load(job["spec"]["runtimeEnvYAML"])["excludes"],
+                "ray_runtime_env.yaml": runtime_env_excludes()}
+    for source, patterns in excludes.items():
+        for include_gitignore in (True, False):  # the image's /app may hold no .gitignore
+            out = tmp_path / f"{source}-{include_gitignore}.zip"
+            names = job_package_names(root, patterns, include_gitignore, out)
+            assert modules <= names, f"{source}: {sorted(modules - names)[:5]} missing from the job package"
+            assert not set(local) & names, f"{source}: {sorted(set(local) & names)} packaged"
 
 
 def test_monitoring_sends_the_clusters_token_to_ray_and_scrapes_the_learner():

@@ -90,7 +90,8 @@ rsync_exclude:
 setup_commands: []
 
 # Ray on 127.0.0.1 where it allows (the dashboard): reach it with `ray dashboard ray-cluster.yaml`.
-# Prometheus on the head scrapes every node through Ray's service-discovery file, with the token.
+# Prometheus on the head scrapes every node through Ray's service-discovery file, with the token. Its
+# database stays on the head's local disk: Prometheus does not support NFS storage.
 head_start_ray_commands:
   - ray stop
   - >-
@@ -99,7 +100,7 @@ head_start_ray_commands:
     --metrics-export-port=8080 --num-cpus=0 --num-gpus=0
   - >-
     cd /app && python deploy/prometheus/render.py --learner 127.0.0.1:9400 --output /tmp/prometheus.yml &&
-    (nohup prometheus --config.file=/tmp/prometheus.yml --storage.tsdb.path=/data/prometheus
+    (nohup prometheus --config.file=/tmp/prometheus.yml --storage.tsdb.path=/var/tmp/gp2e-prometheus
     --web.listen-address=127.0.0.1:9090 > /tmp/prometheus.log 2>&1 &)
 
 worker_start_ray_commands:

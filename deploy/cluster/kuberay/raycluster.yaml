@@ -8,7 +8,9 @@
 # The head runs the learner (python -m learner.main, on its GPU) and advertises no CPUs or GPUs to Ray,
 # so env actors go to the worker groups: cpu-env-actors (eval.actor_num_cpus) and gpu-env-actors
 # (one GPU per env actor, eval.actor_num_gpus=1). Ray's token auth is on (authOptions), with the
-# secret above so that Prometheus can read the same token (monitoring.yaml).
+# secret above so that Prometheus can read the same token (monitoring.yaml). Every pod carries the label
+# app.kubernetes.io/part-of=gp2e, which monitoring.yaml selects on (a RayJob's cluster gets a generated
+# name, so ray.io/cluster cannot). Each pod gets a memory-backed /dev/shm for Ray's object store.
 apiVersion: ray.io/v1
 kind: RayCluster
 metadata:
@@ -29,6 +31,8 @@ spec:
       dashboard-host: "0.0.0.0"
       metrics-export-port: "8080"
     template:
+      metadata:
+        labels: {app.kubernetes.io/part-of: gp2e}
       spec:
         containers:
           - name: ray-head
@@ -62,6 +66,8 @@ spec:
         num-cpus: "16"
         metrics-export-port: "8080"
       template:
+        metadata:
+          labels: {app.kubernetes.io/part-of: gp2e}
         spec:
           containers:
             - name: ray-worker
@@ -74,9 +80,12 @@ spec:
                 limits: {cpu: "16", memory: 32Gi}
               volumeMounts:
                 - {name: shared-data, mountPath: /data}
+                - {name: dshm, mountPath: /dev/shm}
           volumes:
             - name: shared-data
               persistentVolumeClaim: {claimName: gp2e-shared-data}
+            - name: dshm
+              emptyDir: {medium: Memory, sizeLimit: 8Gi}
     - groupName: gpu-env-actors
       replicas: 0
       minReplicas: 0
@@ -86,6 +95,8 @@ spec:
         num-gpus: "1"
         metrics-export-port: "8080"
       template:
+        metadata:
+          labels: {app.kubernetes.io/part-of: gp2e}
         spec:
           containers:
             - name: ray-worker
@@ -98,8 +109,11 @@ spec:
                 limits: {cpu: "4", memory: 24Gi, nvidia.com/gpu: 1}
               volumeMounts:
                 - {name: shared-data, mountPath: /data}
+                - {name: dshm, mountPath: /dev/shm}
           tolerations:
             - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
           volumes:
             - name: shared-data
               persistentVolumeClaim: {claimName: gp2e-shared-data}
+            - name: dshm
+              emptyDir: {medium: Memory, sizeLimit: 8Gi}

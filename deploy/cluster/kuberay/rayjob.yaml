@@ -19,11 +19,12 @@ spec:
     --set data.shards=/data/Fill-v0/shards --set run.out_dir=/data/runs
     --set eval.num_actors=8 --set eval.actor_num_cpus=4 --set eval.actor_num_gpus=1
     --set metrics.host=0.0.0.0
-  # The job package is the image's /app without data, runs, caches or the virtualenv (the same
-  # excludes as configs/ray_runtime_env.yaml), so every node runs the submitted code.
+  # The job package is the image's /app without data, runs, caches, the virtualenv or a linked token (the
+  # same excludes as configs/ray_runtime_env.yaml; a leading "/" anchors at /app, so common/data/ stays),
+  # so every node runs the submitted code.
   runtimeEnvYAML: |
     working_dir: /app
-    excludes: [".git", ".venv", ".cache", "runs", "data", "demos", "shards", "**/__pycache__", "*.pt", "*.h5", "*.msgpack"]
+    excludes: ["/.git", "/.venv", "/.cache", "/runs", "/data", "/demos", "/shards", "__pycache__", "*.pt", "*.h5", "*.msgpack", "/deploy/prometheus/ray_auth_token"]
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 3600
   activeDeadlineSeconds: 259200
@@ -40,6 +41,9 @@ spec:
         dashboard-host: 0.0.0.0
         metrics-export-port: '8080'
       template:
+        metadata:
+          labels:
+            app.kubernetes.io/part-of: gp2e
         spec:
           containers:
           - name: ray-head
@@ -91,6 +95,9 @@ spec:
         num-cpus: '16'
         metrics-export-port: '8080'
       template:
+        metadata:
+          labels:
+            app.kubernetes.io/part-of: gp2e
         spec:
           containers:
           - name: ray-worker
@@ -109,10 +116,16 @@ spec:
             volumeMounts:
             - name: shared-data
               mountPath: /data
+            - name: dshm
+              mountPath: /dev/shm
           volumes:
           - name: shared-data
             persistentVolumeClaim:
               claimName: gp2e-shared-data
+          - name: dshm
+            emptyDir:
+              medium: Memory
+              sizeLimit: 8Gi
     - groupName: gpu-env-actors
       replicas: 0
       minReplicas: 0
@@ -122,6 +135,9 @@ spec:
         num-gpus: '1'
         metrics-export-port: '8080'
       template:
+        metadata:
+          labels:
+            app.kubernetes.io/part-of: gp2e
         spec:
           containers:
           - name: ray-worker
@@ -142,6 +158,8 @@ spec:
             volumeMounts:
             - name: shared-data
               mountPath: /data
+            - name: dshm
+              mountPath: /dev/shm
           tolerations:
           - key: nvidia.com/gpu
             operator: Exists
@@ -150,3 +168,7 @@ spec:
           - name: shared-data
             persistentVolumeClaim:
               claimName: gp2e-shared-data
+          - name: dshm
+            emptyDir:
+              medium: Memory
+              sizeLimit: 8Gi

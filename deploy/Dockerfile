@@ -25,8 +25,10 @@ WORKDIR /app
 COPY . /app
 RUN bash deploy/setup.sh && rm -rf /var/lib/apt/lists/*
 
-# The virtualenv first on PATH: `python` and `ray` are the project's own.
+# The virtualenv first on PATH: `python` and `ray` are the project's own, in login shells too (the
+# cluster launcher's; Debian's /etc/profile resets PATH, deploy/venv-profile.sh sets it again).
 ENV VIRTUAL_ENV=/app/.venv \
     PATH=/app/.venv/bin:$PATH
+RUN install -m 644 deploy/venv-profile.sh /etc/profile.d/gp2e-venv.sh
 
 CMD ["python", "-m", "learner.main", "--help"]

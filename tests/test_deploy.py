@@ -218,6 +218,29 @@ def test_container_recipe_builds_with_the_projects_setup_script():
     assert any(argument[0].startswith("bash deploy/setup.sh") for argument in runs)
     ignored = (DEPLOY / "Dockerfile.dockerignore").read_text().split()
     assert {".git", ".venv", "runs", "data"} <= set(ignored)
+    assert any("deploy/venv-profile.sh /etc/profile.d/" in " ".join(argument) for argument in runs)
+
+
+def test_a_login_shell_like_the_cluster_launchers_finds_the_images_venv_first():
+    """Debian's /etc/profile resets PATH (the image's ENV PATH is lost, so `ray` was "not found" under
+    `ray up`); the profile.d file the image installs puts the venv back in front."""
+    image_env = ["PATH=/app/.venv/bin:/usr/local/bin:/usr/bin:/bin", "HOME=/root"]
+
+    def login_path(*extra: str) -> str:
+        script = "; ".join([". /etc/profile", *extra, 'echo "$PATH"'])
+        return subprocess.run(["env", "-i", *image_env, "bash", "--noprofile", "--norc", "-c", script],
+                              capture_output=True, text=True, check=True).stdout
+
+    plain, fixed = login_path(), login_path(f". {DEPLOY / 'venv-profile.sh'}")
+    assert not plain.startswith("/app/.venv/bin:"), "Debian's /etc/profile no longer resets PATH"
+    assert fixed.startswith("/app/.venv/bin:")
+
+
+def test_the_launchers_head_container_gets_the_gpu_the_learner_trains_on():
+    config = yaml.safe_load((DEPLOY / "cluster" / "ray-cluster.yaml").read_text())
+    assert "--gpus all" in config["docker"]["head_run_options"]
+    gpu_nodes = [node for node in config["available_node_types"].values() if node["resources"].get("GPU")]
+    assert all("--gpus all" in node["docker"]["worker_run_options"] for node in gpu_nodes)
 
 
 # Prometheus

@@ -6,6 +6,8 @@
 # env actor, eval.actor_num_gpus=1). Every node runs the image built from deploy/Dockerfile.
 #
 # Before `ray up`:
+#   0. on the machine you launch from: `pip install boto3` (Ray's AWS provider needs it; Ray does not
+#      install it) and AWS credentials;
 #   1. build deploy/Dockerfile, push it to a registry the nodes can pull from, and put its full
 #      name in docker.image below;
 #   2. create a shared file system (EFS or any NFS server reachable from the nodes) holding the shards,
@@ -37,6 +39,9 @@ docker:
   run_options:
     - --ulimit nofile=65536:65536
     - --volume /mnt/gp2e:/data
+  # The learner trains on the head's GPU: without this its container sees none and trains on the CPU.
+  head_run_options:
+    - --gpus all
 
 # Mount the shared file system on every host before its container starts (SHARED_FS: e.g. the EFS
 # file system's DNS name followed by ":/").

@@ -3,7 +3,7 @@
 ``EvalWorker`` is a plain class (usable in-process for tests and debugging); ``make_eval_actor``
 wraps it as a Ray actor with the resources a cluster needs to place it. Weights travel as one
 ``ray.put`` per version, passed inside a list so Ray does not fetch them for a worker that already
-holds that version: a worker loads only versions newer than its own.
+holds that version.
 """
 
 from __future__ import annotations
@@ -59,8 +59,11 @@ class EvalWorker:
         return os.getpid()
 
     def load_weights(self, version: int, weights: list[Any]) -> bool:
-        """Load ``weights[0]`` (an ObjectRef or a state dict) if ``version`` is newer than ours."""
-        if version <= self.version:
+        """Load ``weights[0]`` (an ObjectRef or a state dict) unless ``version`` is the one held.
+
+        Older versions load too: a seed rerun after a death may reach an actor that has moved on.
+        """
+        if version == self.version:
             return False
         state = weights[0]
         if not isinstance(state, dict):

@@ -93,12 +93,17 @@ class RayBackend:
         return ready
 
     def result(self, call: Any) -> Any:
+        exceptions = self.ray.exceptions
         try:
             return self.ray.get(call)
-        except self.ray.exceptions.RayTaskError as exc:
+        except exceptions.RayTaskError as exc:
             cause = getattr(exc, "cause", None) or exc
             raise WorkItemError(f"{type(cause).__name__}: {first_line(cause)}") from None
-        except self.ray.exceptions.RayActorError as exc:
+        except exceptions.RayActorError as exc:
+            if exc.actor_init_failed:  # its constructor raised: a fresh actor would raise again
+                raise WorkerStartError(f"the worker's constructor failed: {last_line(exc)}") from None
+            raise WorkerDied(first_line(exc)) from None
+        except exceptions.OutOfMemoryError as exc:  # Ray's memory monitor killed the worker
             raise WorkerDied(first_line(exc)) from None
 
     def kill(self, actor: Any) -> None:
@@ -159,6 +164,7 @@ class _Slot:
     actor: Any
     pid: int | None = None
     busy: bool = True  # starting counts as busy
+    started: bool = False
     deaths_in_a_row: int = 0
 
 
@@ -197,8 +203,10 @@ class ActorPool:
         """Add ``count`` actors; they take items once their ``start`` has returned."""
         with self._lock:
             for _ in range(count):
-                self._slots.append(_Slot(self.make_actor()))
-                self._start(len(self._slots) - 1)
+                slot = _Slot(self.make_actor())
+                call = self.backend.call(slot.actor, "start", ())
+                self._slots.append(slot)
+                self._calls[call] = (len(self._slots) - 1, _STARTING)
 
     def add(self, item: Any, arguments: tuple | None = None) -> None:
         """Queue ``item``; the work method gets ``arguments`` (default: the item itself)."""
@@ -216,19 +224,23 @@ class ActorPool:
 
     def dispatch(self) -> None:
         """Give queued items to idle actors, in queue order."""
+        started = []
         with self._lock:
             for index, slot in enumerate(self._slots):
                 if not self._queue:
-                    return
+                    break
                 if slot.busy:
                     continue
-                item = self._queue.popleft()
+                item = self._queue[0]
+                call = self.backend.call(slot.actor, self.method, self._arguments[item])
+                self._queue.popleft()
                 self._attempts[item] += 1
                 slot.busy = True
-                call = self.backend.call(slot.actor, self.method, self._arguments[item])
                 self._calls[call] = (index, item)
-                if self.on_start is not None:
-                    self.on_start(item, slot.pid)
+                started.append((item, slot.pid))
+        if self.on_start is not None:  # outside the lock: the callback may use the pool
+            for item, pid in started:
+                self.on_start(item, pid)
 
     def collect(self, timeout: float | None = None) -> list[Finished | Died]:
         """Wait up to ``timeout`` seconds (None: until one returns) for calls; what they gave, in order."""
@@ -265,10 +277,12 @@ class ActorPool:
         except WorkerDied as exc:
             self._died(index, "its start", str(exc))
             return
+        except WorkItemError as exc:  # start() itself raised: not an episode's fault
+            raise WorkerStartError(f"a worker's start failed: {exc}") from None
         if error is not None:
             raise WorkerStartError(error)
-        slot.pid, slot.busy = pid, False
-        if not self._first_started and not any(other.busy for other in self._slots):
+        slot.pid, slot.busy, slot.started = pid, False, True
+        if not self._first_started and all(other.started for other in self._slots):
             self._first_started = True
             self.report.startup_seconds = time.perf_counter() - self._created
 
@@ -342,3 +356,9 @@ def run_episodes(pool: ActorPool, workers: int, items: Sequence[Any], on_result:
 def first_line(exc: BaseException) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
+
+
+def last_line(exc: BaseException) -> str:
+    """The end of a remote traceback: the exception that was raised."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__

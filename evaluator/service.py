@@ -146,8 +146,10 @@ class Evaluator:
         """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list (or ``seeds``);
         returns at once."""
         self._raise_failure()
-        reference = self.backend.share(weights)
         seeds = list(seeds) if seeds is not None else self.config.seeds()
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"an evaluation needs distinct seeds, got {seeds}")
+        reference = self.backend.share(weights)
         with self._lock:
             if version.version in self._pending:
                 raise ValueError(f"version {version.version} is already being evaluated")
@@ -188,7 +190,7 @@ class Evaluator:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10)
-        self._pool.shutdown()
+        self._pool.shutdown()  # a scheduler thread still in collect() then fails, and says nothing
 
     def _raise_failure(self) -> None:
         if self._failure is not None:
@@ -199,13 +201,18 @@ class Evaluator:
             self._schedule()
             return
         except EvaluatorError as exc:
-            self._failure = exc
+            failure = exc
         except WorkersKeepDying as exc:
-            self._failure = EvaluatorError(f"{exc}; raise eval.max_actor_restarts "
-                                           f"({self.config.max_actor_restarts}) if deaths are expected")
+            failure = EvaluatorError(f"{exc}; raise eval.max_actor_restarts "
+                                     f"({self.config.max_actor_restarts}) if deaths are expected")
         except Exception as exc:
-            self._failure = EvaluatorError(f"evaluator failed: {exc}")
-        logger.error("%s", self._failure)
+            failure = EvaluatorError(f"evaluator failed: {exc}")
+        finally:
+            self._report_crashes()  # the death that failed the pool too
+        if self._stop.is_set():
+            return  # close() shut the pool down under a collect() still running
+        self._failure = failure
+        logger.error("%s", failure)
 
     def _schedule(self) -> None:
         while not self._stop.is_set():

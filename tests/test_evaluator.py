@@ -88,6 +88,21 @@ def test_an_actor_that_keeps_dying_fails_the_evaluation_clearly(ray_cluster):
         evaluator.close()
 
 
+@pytest.mark.slow
+def test_an_actor_whose_constructor_fails_fails_the_evaluation_with_the_cause(ray_cluster):
+    """EvalWorker's constructor refuses the env config: no retries, and the error names the cause."""
+    spec, weights = policy_spec_and_weights()
+    bad_env = {**ENV_CONFIG, "task": "NoSuchTask-v0"}
+    evaluator = Evaluator(EvalConfig(episodes=1, num_actors=1), bad_env, spec)
+    try:
+        evaluator.submit(WeightsVersion(1, 1, 1), weights)
+        with pytest.raises(EvaluatorError, match="constructor failed: .*unknown task 'NoSuchTask-v0'"):
+            evaluator.wait(timeout=300)
+    finally:
+        evaluator.close()
+    assert evaluator.total_deaths == 0
+
+
 def eval_worker_pids() -> set[int]:
     """Processes that host an EvalWorker now (Ray names them after the actor class)."""
     pids = set()

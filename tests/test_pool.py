@@ -87,6 +87,11 @@ def test_a_worker_that_keeps_dying_while_starting_fails_the_pool():
         run([1, 2], Crashes(starts=99), workers=1, max_attempts=3)
 
 
+def test_startup_time_is_when_every_first_actor_has_started():
+    _, report = run(list(range(6)), Crashes(), workers=3)
+    assert report.startup_seconds > 0
+
+
 def test_a_worker_that_died_starting_twice_is_replaced_and_works():
     results, report = run([1, 2], Crashes(starts=2), workers=1, max_attempts=3)
     assert results == {1: 10, 2: 20} and report.restarts == 2
@@ -129,6 +134,7 @@ class ScriptedEvalWorker:
         return 1, None
 
     def run_episode(self, version, weights, seed):
+        self.crashes.runs.append((version, seed))
         if self.crashes.items.get((version, seed), 0) > 0:
             self.crashes.items[(version, seed)] -= 1
             raise WorkerDied("killed")
@@ -155,6 +161,19 @@ def test_evaluator_holds_every_seed_once_per_version_and_counts_deaths_per_versi
         assert sorted(result["seed"] for result in summary.results) == [10, 11, 12, 13]
         assert summary.successes == 2
     assert (summaries[1].actor_deaths, summaries[2].actor_deaths, evaluator.total_deaths) == (0, 2, 2)
+    expected_runs = [(version, seed) for version in (1, 2) for seed in range(10, 14)] + [(2, 11)] * 2
+    assert sorted(crashes.runs) == sorted(expected_runs)  # each seed once per version, plus the reruns
+
+
+def test_evaluator_refuses_an_evaluation_without_distinct_seeds():
+    evaluator = in_process_evaluator(Crashes(), episodes=2, num_actors=1)
+    try:
+        for seeds in ([], [3, 3]):
+            with pytest.raises(ValueError, match="distinct seeds"):
+                evaluator.submit(WeightsVersion(1, 10, 1), {}, seeds=seeds)
+        assert evaluator.outstanding() == 0
+    finally:
+        evaluator.close()
 
 
 def test_evaluator_fails_clearly_when_a_seed_keeps_killing_its_actor():
@@ -211,3 +230,19 @@ def test_evaluator_reports_progress_while_it_waits_and_in_a_log_at_most_every_te
     lines = log.getvalue().splitlines()
     assert evaluator.episodes_finished == 20 and seen == sorted(seen)
     assert 1 <= len(lines) <= 10 and lines[-1].startswith("[evaluator] PickCube-v0: 20/20 episodes")
+
+
+def test_an_env_actor_loads_an_older_version_when_a_rerun_seed_needs_it():
+    """A seed rerun after a death may land on an actor that already holds a newer version."""
+    import numpy as np
+    from test_evaluator import ENV_CONFIG, policy_spec_and_weights
+
+    from actors.env_actor import EvalWorker
+
+    spec, first = policy_spec_and_weights()
+    second = {name: value + 1.0 for name, value in first.items()}
+    worker = EvalWorker(ENV_CONFIG, spec)  # no start(): the env is not needed to load weights
+    assert worker.load_weights(2, [second]) and worker.load_weights(1, [first])
+    assert worker.version == 1 and not worker.load_weights(1, [second])
+    name, value = next(iter(first.items()))
+    np.testing.assert_array_equal(worker.policy.state_dict()[name].numpy(), value)

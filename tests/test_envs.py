@@ -170,15 +170,3 @@ def test_native_patches_fix_the_cpu_interpolation_and_leave_the_install_alone(tm
     assert "dense_volume_create_device" in (tmp_path / "native" / "warp.cpp").read_text().split(
         "#endif // WP_DISABLE_CUDA")[-2]
 
-
-@pytest.mark.slow
-def test_a_headless_env_prints_no_display_warnings():
-    """SAPIEN's "GLFW error: X11 ..." lines on every env read as failures to a new user."""
-    probe = ("from common.envs import EnvConfig, make_env\n"
-             "env = make_env(EnvConfig(task='PickCube-v0', sim_device='cpu', n_points=64))\n"
-             "env.reset(seed=0)\nprint('made')\n")
-    environment = {key: value for key, value in os.environ.items() if key != "DISPLAY"}
-    result = subprocess.run([sys.executable, "-c", probe], cwd=REPO, env=environment, capture_output=True,
-                            text=True, timeout=600)
-    assert result.returncode == 0 and "made" in result.stdout, result.stderr[-2000:]
-    assert "GLFW" not in result.stderr and "GLFW" not in result.stdout

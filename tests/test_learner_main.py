@@ -78,6 +78,13 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     assert best["step"] == summary["best"]["step"]
     steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
     assert steps == sorted(steps) and max(steps) >= 30
+    # What the user watches (not a terminal here): one plain line per round with the stage's step budget
+    # and an ETA, nothing twice, and none of SAPIEN's headless display warnings from the env actors.
+    round_lines = [line for line in result.stdout.splitlines() if line.startswith("[learner] step ")]
+    assert len(round_lines) == len(steps) and all(" ETA " in line for line in round_lines)
+    assert round_lines[0].startswith(f"[learner] step {steps[0]}/30 stage 1: train loss ")
+    assert "RoundStats" not in result.stdout + result.stderr
+    assert "GLFW" not in result.stdout + result.stderr
     assert best["metadata"]["env"]["n_points"] == 256
     # The quickstart's data and state encoding: 2 x 256 points stored, 50 goal points, qvel hidden, and
     # the encoder's statistics fitted from the training split and saved with the weights.

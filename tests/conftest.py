@@ -27,8 +27,14 @@ def ray_cluster():
     from actors.ray_work import WORKER_NICENESS_VARIABLE
 
     if not ray.is_initialized():
+        # Read by the raylet as it starts; set only for that, so no later test's subprocess inherits it.
+        before = os.environ.get(WORKER_NICENESS_VARIABLE)
         os.environ.setdefault(WORKER_NICENESS_VARIABLE, "0")
-        ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+        try:
+            ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+        finally:
+            if before is None:
+                del os.environ[WORKER_NICENESS_VARIABLE]
     yield ray
     ray.shutdown()
 

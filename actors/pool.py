@@ -195,10 +195,6 @@ class ActorPool:
     def actors(self) -> list[Any]:
         return [slot.actor for slot in self._slots]
 
-    @property
-    def pids(self) -> list[int | None]:
-        return [slot.pid for slot in self._slots]
-
     def grow(self, count: int) -> None:
         """Add ``count`` actors; they take items once their ``start`` has returned."""
         with self._lock:

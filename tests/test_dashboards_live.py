@@ -72,21 +72,33 @@ def wait_for(condition, timeout: float, what: str, interval: float = 0.5) -> Non
     pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-@pytest.fixture
-def ray_head():
-    """A one-node Ray cluster with token auth, in its own temp dir and on free ports."""
-    root = Path(tempfile.mkdtemp(prefix="gp2e-ray-"))
-    env = token_auth_env(root)
-    token = Path(env["RAY_AUTH_TOKEN_PATH"])
+GCS_EXPORTER_READY = "Exporter initialized."
+GCS_EXPORTER_GAVE_UP = "Failed to establish connection to the event+metrics exporter agent"
+HEAD_ATTEMPTS = 3
+SD_FILE_NAME = "prom_metrics_service_discovery.json"  # Ray's service-discovery file for Prometheus
+
+
+def gcs_exporter_state(temp_dir: Path) -> str | None:
+    """"ready", "gave up" or None (undecided) for the GCS's connection to the head's metrics agent."""
+    try:
+        text = (temp_dir / "session_latest" / "logs" / "gcs_server.out").read_text(errors="replace")
+    except OSError:
+        return None
+    if GCS_EXPORTER_READY in text:
+        return "ready"
+    return "gave up" if GCS_EXPORTER_GAVE_UP in text else None
+
+
+def start_head(env: dict[str, str], temp_dir: Path, log_path: Path) -> tuple[subprocess.Popen, int]:
+    """Start a head and wait until its node is in the service-discovery file; (process, GCS port)."""
     gcs_port = free_port()
-    temp_dir = root / "ray"
-    command = head_command(temp_dir, 2, gcs_port, free_port())
-    log = open(root / "head.log", "w")
-    process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    sd_file = temp_dir / "prom_metrics_service_discovery.json"
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(head_command(temp_dir, 2, gcs_port, free_port()), env=env, stdout=log,
+                                   stderr=subprocess.STDOUT, start_new_session=True)
+    sd_file = temp_dir / SD_FILE_NAME
 
     def node_listed() -> bool:
-        assert process.poll() is None, (root / "head.log").read_text()[-3000:]
+        assert process.poll() is None, log_path.read_text()[-3000:]
         try:
             return bool(json.loads(sd_file.read_text())[0]["targets"])
         except (OSError, ValueError, IndexError, KeyError):
@@ -94,10 +106,39 @@ def ray_head():
 
     try:
         wait_for(node_listed, 120, "Ray's service-discovery file")
-        yield SimpleNamespace(address=f"127.0.0.1:{gcs_port}", sd_file=sd_file, token=token, env=env)
-    finally:
+        wait_for(lambda: gcs_exporter_state(temp_dir) is not None, 120, "the GCS's metrics exporter")
+    except BaseException:
         stop_group(process)
-        log.close()
+        raise
+    return process, gcs_port
+
+
+@pytest.fixture
+def ray_head():
+    """A one-node Ray cluster with token auth, in its own temp dir and on free ports, whose GCS exports.
+
+    Ray's GCS waits a fixed 30 s (not configurable) for the head's metrics agent and then never exports
+    its own series (``ray_actors`` with ``Source="gcs"``: the actor-state panel). On a busy machine the
+    agent can start later than that, so a head whose GCS gave up is replaced, at most HEAD_ATTEMPTS times.
+    """
+    root = Path(tempfile.mkdtemp(prefix="gp2e-ray-"))
+    env = token_auth_env(root)
+    process = None
+    try:
+        for attempt in range(1, HEAD_ATTEMPTS + 1):
+            temp_dir = root / f"ray{attempt}"
+            process, gcs_port = start_head(env, temp_dir, root / f"head{attempt}.log")
+            if gcs_exporter_state(temp_dir) == "ready":
+                break
+            print(f"head {attempt}: its GCS gave up on the metrics agent (busy machine); starting another")
+            stop_group(process)
+        else:
+            pytest.fail(f"{HEAD_ATTEMPTS} Ray heads in a row started the metrics agent too late for the GCS")
+        yield SimpleNamespace(address=f"127.0.0.1:{gcs_port}", sd_file=temp_dir / SD_FILE_NAME,
+                              token=Path(env["RAY_AUTH_TOKEN_PATH"]), env=env)
+    finally:
+        if process is not None:
+            stop_group(process)
         shutil.rmtree(root, ignore_errors=True)
 
 

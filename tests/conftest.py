@@ -6,6 +6,18 @@ import os
 import pytest
 
 
+def pytest_collection_modifyitems(config, items):
+    """Two pytest workers (``-n 2 --dist loadgroup`` in pyproject.toml): the tests marked ``alongside`` run
+    on one, every other test runs on the other in its usual order, one at a time as before.
+
+    The Fill-v0 expert test is a single-core simulation of about 12 minutes; beside the rest it no longer
+    adds its length to the suite's, and the rest keeps its one-test-at-a-time load on the Ray cluster.
+    """
+    for item in items:
+        group = "alongside" if item.get_closest_marker("alongside") else "in-order"
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
 @pytest.fixture(scope="module")
 def single_thread():
     """Tiny tensors gain nothing from threads, and a busy machine makes OpenMP barriers very slow.

@@ -241,6 +241,7 @@ def test_other_settings_in_the_same_folder_are_refused(pick_demos: Path, pick_sh
 
 
 @pytest.mark.slow
+@pytest.mark.alongside
 def test_fill_expert_demo_converts_from_its_initial_state(ray_cluster, tmp_path: Path) -> None:
     """A full Fill-v0 expert episode (about 90 steps): recorded with env_init_state only, replayed from it."""
     from mani_skill2.utils.io_utils import load_json

@@ -170,3 +170,34 @@ def test_native_patches_fix_the_cpu_interpolation_and_leave_the_install_alone(tm
     assert "dense_volume_create_device" in (tmp_path / "native" / "warp.cpp").read_text().split(
         "#endif // WP_DISABLE_CUDA")[-2]
 
+
+
+def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_path, monkeypatch):
+    """Env actors starting together must not build the same Warp module into the cache at once."""
+    import threading
+    import time
+
+    monkeypatch.setenv("GP2E_CACHE_DIR", str(tmp_path))
+    cpu_path.warp_cpu_dir().mkdir(parents=True)
+    building = []
+    overlaps = []
+
+    class FakeModule:
+        def __init__(self, dll=None):
+            self.dll = dll
+
+        def load(self, device):
+            building.append(self)
+            overlaps.append(len(building))
+            time.sleep(0.2)
+            building.remove(self)
+            return True
+
+    cpu_path._serialise_kernel_builds(FakeModule)
+    threads = [threading.Thread(target=FakeModule().load, args=("cpu",)) for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert overlaps == [1, 1, 1]
+    assert FakeModule(dll="loaded").load("cpu") and len(overlaps) == 3

@@ -19,6 +19,7 @@ installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements b
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import hashlib
 import os
 import shutil
@@ -352,6 +353,29 @@ def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify
     os.replace(partial, dll_path)
 
 
+def _serialise_kernel_builds(module_class: type) -> None:
+    """Let one process at a time build a kernel module into the shared cache.
+
+    Warp writes a module's generated source, object file and hash under fixed names, so env actors that
+    start together on a fresh machine could compile from, or load, each other's half-written files. Under
+    a file lock the later process finds the finished build by its hash and loads it.
+    """
+    if getattr(module_class.load, "serialised", False):
+        return
+    load = module_class.load
+    lock_path = warp_cpu_dir() / ".kernel-build.lock"
+
+    def load_locked(module, device):
+        if device == "cpu" and module.dll:
+            return True
+        with open(lock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            return load(module, device)
+
+    load_locked.serialised = True
+    module_class.load = load_locked
+
+
 INLINE = "static inline __attribute__((always_inline))"
 
 
@@ -381,6 +405,7 @@ def _patch_warp(warp: types.ModuleType) -> None:
 
     warp.build.load_dll = load_our_core
     warp.build.build_dll = _compile_kernel_module
+    _serialise_kernel_builds(warp.context.Module)
     _inline_cpu_templates(warp.codegen)
     warp.init()
     runtime = warp.context.runtime

@@ -2,6 +2,7 @@
 # One-command setup on Debian 12 (bookworm), as root, with or without a GPU:
 #   system packages (software Vulkan from bookworm-backports, Vulkan headers, compilers, Prometheus),
 #   the virtualenv .venv with this package, and the ManiSkill2 CPU path in the project cache.
+#   GP2E_CUDA=1 also builds ManiSkill2's Warp for GPUs (GP2E_CUDA_ARCHS, default 80,90: A100 and H100).
 # Safe to run again: finished steps are skipped.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -76,8 +77,9 @@ if [ ! -x "$VENV/bin/python" ]; then
   log "creating virtualenv $VENV"
   "$PYTHON" -m venv "$VENV"
 fi
-log "installing the package and its dependencies into $VENV (versions from deploy/constraints.txt)"
-"$VENV/bin/python" -m pip install -q -c deploy/constraints.txt -e ".[dev]" 2>&1 \
+log "installing the package and its dependencies into $VENV (versions from deploy/constraints.txt;"
+log "  with NVIDIA's CUDA 13 compiler wheels, about 500 MB, which build ManiSkill2's Warp for GPUs)"
+"$VENV/bin/python" -m pip install -q -c deploy/constraints.txt -e ".[dev,cuda-build]" 2>&1 \
   | { grep -v "^WARNING: Location" || true; } \
   || die "pip could not install the package; see its output above"
 "$VENV/bin/python" -m pip check || die "the installed Python packages conflict; see the list above"
@@ -86,6 +88,10 @@ log "installing the package and its dependencies into $VENV (versions from deplo
 
 log "building the ManiSkill2 CPU path (Vulkan shim layer, CPU Warp)"
 "$VENV/bin/python" -m common.envs.prepare
+if [ "${GP2E_CUDA:-0}" = 1 ]; then
+  log "building ManiSkill2's Warp for GPUs (CUDA, sm_${GP2E_CUDA_ARCHS:-80,90})"
+  "$VENV/bin/python" -m common.envs.prepare --cuda --cuda-archs "${GP2E_CUDA_ARCHS:-80,90}"
+fi
 
 if vulkaninfo --summary 2>/dev/null | grep -q "deviceName"; then
   log "Vulkan devices: $(vulkaninfo --summary 2>/dev/null | grep deviceName | sed 's/.*= //' | paste -sd ', ')"

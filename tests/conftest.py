@@ -10,8 +10,9 @@ def pytest_collection_modifyitems(config, items):
     """Two pytest workers (``-n 2 --dist loadgroup`` in pyproject.toml): the tests marked ``alongside`` run
     on one, every other test runs on the other in its usual order, one at a time as before.
 
-    The Fill-v0 expert test is a single-core simulation of about 12 minutes; beside the rest it no longer
-    adds its length to the suite's, and the rest keeps its one-test-at-a-time load on the Ray cluster.
+    The Fill-v0 expert test (a single-core simulation of about 12 minutes, on that worker's own Ray cluster)
+    and the CUDA build check (a few minutes of compiling): beside the rest they no longer add their length
+    to the suite's, and the rest keeps its one-test-at-a-time load on its Ray cluster.
     """
     for item in items:
         group = "alongside" if item.get_closest_marker("alongside") else "in-order"

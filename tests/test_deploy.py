@@ -215,7 +215,13 @@ def test_container_recipe_builds_with_the_projects_setup_script():
     assert instructions[0] == ["FROM", "debian:bookworm"]
     assert ["COPY", ". /app"] in instructions
     runs = [arguments for keyword, *arguments in instructions if keyword == "RUN"]
-    assert any(argument[0].startswith("bash deploy/setup.sh") for argument in runs)
+    setup_runs = [" ".join(argument) for argument in runs if "bash deploy/setup.sh" in " ".join(argument)]
+    assert setup_runs and "GP2E_CUDA=$GP2E_CUDA" in setup_runs[0]  # one recipe; a build arg picks the GPU
+    assert ["ARG", "GP2E_CUDA=0"] in instructions
+    assert "NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics" in recipe  # CUDA, and Vulkan for SAPIEN
+    assert "nvidia_icd.json" in recipe
+    setup = (DEPLOY / "setup.sh").read_text()
+    assert '"${GP2E_CUDA:-0}" = 1' in setup and "common.envs.prepare --cuda" in setup
     ignored = (DEPLOY / "Dockerfile.dockerignore").read_text().split()
     assert {".git", ".venv", "runs", "data"} <= set(ignored)
     assert any("deploy/venv-profile.sh /etc/profile.d/" in " ".join(argument) for argument in runs)

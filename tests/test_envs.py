@@ -172,19 +172,18 @@ def test_native_patches_fix_the_cpu_interpolation_and_leave_the_install_alone(tm
 
 
 
-def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_path, monkeypatch):
+def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_path):
     """Env actors starting together must not build the same Warp module into the cache at once."""
     import threading
     import time
 
-    monkeypatch.setenv("GP2E_CACHE_DIR", str(tmp_path))
-    cpu_path.warp_cpu_dir().mkdir(parents=True)
     building = []
     overlaps = []
 
     class FakeModule:
         def __init__(self, dll=None):
             self.dll = dll
+            self.cuda = None
 
         def load(self, device):
             building.append(self)
@@ -193,7 +192,7 @@ def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_
             building.remove(self)
             return True
 
-    cpu_path._serialise_kernel_builds(FakeModule)
+    cpu_path._serialise_kernel_builds(FakeModule, tmp_path)
     threads = [threading.Thread(target=FakeModule().load, args=("cpu",)) for _ in range(3)]
     for thread in threads:
         thread.start()

@@ -13,7 +13,7 @@ installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements b
   sent to the CPU, particles uploaded to the renderer through SAPIEN's attribute API instead of a
   CUDA-Vulkan shared buffer, and Pinch's CUDA-only Chamfer distance replaced by a KD-tree.
 
-``activate("cuda")`` applies none of the CPU patches: ManiSkill2's GPU code path stays as shipped.
+``activate("cuda")`` applies none of the CPU patches; it loads the CUDA build of ``gpu_path`` instead.
 """
 
 from __future__ import annotations
@@ -242,6 +242,10 @@ def activate(sim_device: str) -> str:
     _redirect_sdf_cache()
     if device == "cpu":
         _activate_cpu()
+    else:
+        from common.envs import gpu_path
+
+        gpu_path.activate_cuda()
     _active_device = device
     return device
 
@@ -353,7 +357,7 @@ def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify
     os.replace(partial, dll_path)
 
 
-def _serialise_kernel_builds(module_class: type) -> None:
+def _serialise_kernel_builds(module_class: type, cache_dir: Path) -> None:
     """Let one process at a time build a kernel module into the shared cache.
 
     Warp writes a module's generated source, object file and hash under fixed names, so env actors that
@@ -363,10 +367,10 @@ def _serialise_kernel_builds(module_class: type) -> None:
     if getattr(module_class.load, "serialised", False):
         return
     load = module_class.load
-    lock_path = warp_cpu_dir() / ".kernel-build.lock"
+    lock_path = cache_dir / ".kernel-build.lock"
 
     def load_locked(module, device):
-        if device == "cpu" and module.dll:
+        if module.dll if device == "cpu" else module.cuda:
             return True
         with open(lock_path, "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
@@ -405,7 +409,7 @@ def _patch_warp(warp: types.ModuleType) -> None:
 
     warp.build.load_dll = load_our_core
     warp.build.build_dll = _compile_kernel_module
-    _serialise_kernel_builds(warp.context.Module)
+    _serialise_kernel_builds(warp.context.Module, warp_cpu_dir())
     _inline_cpu_templates(warp.codegen)
     warp.init()
     runtime = warp.context.runtime

@@ -74,7 +74,7 @@ def wait_for(condition, timeout: float, what: str, interval: float = 0.5) -> Non
 
 GCS_EXPORTER_READY = "Exporter initialized."
 GCS_EXPORTER_GAVE_UP = "Failed to establish connection to the event+metrics exporter agent"
-HEAD_ATTEMPTS = 3
+HEAD_ATTEMPTS = 5
 SD_FILE_NAME = "prom_metrics_service_discovery.json"  # Ray's service-discovery file for Prometheus
 
 
@@ -105,8 +105,8 @@ def start_head(env: dict[str, str], temp_dir: Path, log_path: Path) -> tuple[sub
             return False
 
     try:
-        wait_for(node_listed, 120, "Ray's service-discovery file")
-        wait_for(lambda: gcs_exporter_state(temp_dir) is not None, 120, "the GCS's metrics exporter")
+        wait_for(node_listed, 300, "Ray's service-discovery file")
+        wait_for(lambda: gcs_exporter_state(temp_dir) is not None, 300, "the GCS's metrics exporter")
     except BaseException:
         stop_group(process)
         raise

@@ -8,8 +8,9 @@
 # Before `ray up`:
 #   0. on the machine you launch from: `pip install boto3` (Ray's AWS provider needs it; Ray does not
 #      install it) and AWS credentials;
-#   1. build deploy/Dockerfile, push it to a registry the nodes can pull from, and put its full
-#      name in docker.image below;
+#   1. build deploy/Dockerfile with `--build-arg GP2E_CUDA=1` (the GPU image: ManiSkill2's Warp built
+#      with CUDA; it runs on the CPU nodes too), push it to a registry the nodes can pull from, and put
+#      its full name in docker.image below;
 #   2. create a shared file system (EFS or any NFS server reachable from the nodes) holding the shards,
 #      and put its address in SHARED_FS below; every node mounts it at /mnt/gp2e, seen as /data in
 #      the container (shards under /data/<task>/shards, runs under /data/runs);

@@ -1,4 +1,5 @@
-# KubeRay RayCluster for the GP2E service (KubeRay >= 1.6, Ray 2.61, image built from deploy/Dockerfile).
+# KubeRay RayCluster for the GP2E service (KubeRay >= 1.6, Ray 2.61, image built from deploy/Dockerfile
+# with --build-arg GP2E_CUDA=1: ManiSkill2's Warp built with CUDA; the same image serves the CPU pods).
 #
 # Before applying:
 #   kubectl create secret generic gp2e-ray-auth-token \

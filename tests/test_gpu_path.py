@@ -42,6 +42,21 @@ def test_gencodes_are_machine_code_per_arch_and_ptx_of_the_newest():
             gpu_path.parse_archs(bad)
 
 
+def test_a_build_is_used_on_the_gpus_it_runs_on(tmp_path, monkeypatch):
+    assert gpu_path.build_runs_on((80, 90), 86) == "machine code"  # A10G runs sm_80 code
+    assert gpu_path.build_runs_on((80, 90), 90) == "machine code"
+    assert gpu_path.build_runs_on((80, 90), 100) == "ptx"  # newer than every build: the driver JITs
+    assert gpu_path.build_runs_on((90,), 80) is None
+    monkeypatch.setenv("GP2E_CACHE_DIR", str(tmp_path))
+    assert gpu_path.cached_build_for(86) is None
+    for archs in ((90,), (80, 90)):
+        library = gpu_path.warp_cuda_library(archs)
+        library.parent.mkdir(parents=True)
+        library.touch()
+    assert gpu_path.cached_build_for(86) == gpu_path.warp_cuda_library((80, 90))
+    assert gpu_path.cached_build_for(75) is None
+
+
 def test_bad_archs_on_the_command_line_are_one_line_and_exit_2(capsys):
     assert run_cli(prepare.main, ["--cuda", "--cuda-archs", "hopper"]) == 2
     err = capsys.readouterr().err.strip()

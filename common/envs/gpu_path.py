@@ -278,19 +278,32 @@ def device_arch() -> int:
     return 10 * major + minor
 
 
+def build_runs_on(archs: tuple[int, ...], device: int) -> str | None:
+    """How a build for ``archs`` runs on a GPU of SM version ``device``: "machine code" of the same major
+    version and no newer minor (sm_80 code runs on the sm_86 A10G), "ptx" of the newest architecture
+    compiled by the driver for a newer GPU, or None."""
+    if any(arch // 10 == device // 10 and arch <= device for arch in archs):
+        return "machine code"
+    return "ptx" if max(archs) <= device else None
+
+
+def cached_build_for(device: int) -> Path | None:
+    """A build in the cache that runs on ``device``, machine code preferred over PTX."""
+    builds = {}
+    for library in cpu_path.cache_root().glob(f"warp-cuda-v{GPU_PATH_VERSION}-sm*/lib/warp.so"):
+        archs = tuple(int(arch) for arch in library.parent.parent.name.rsplit("-sm", 1)[1].split("_"))
+        builds.setdefault(build_runs_on(archs, device), library)
+    return builds.get("machine code") or builds.get("ptx")
+
+
 def activate_cuda() -> None:
     """Make this process's soft-body envs use our CUDA build of Warp instead of building the stock one.
 
-    Uses a build for the device's own architecture, or the default build when it covers it; builds it
-    into the cache if neither exists (a toolkit is then needed on the node).
+    Uses a cached build that runs on the device (the image's sm_80/sm_90 one covers A100, A10G, L4, H100);
+    otherwise builds one for the device into the cache (a CUDA toolkit is then needed on the node).
     """
     arch = device_arch()
-    candidates = [DEFAULT_ARCHS] if arch in DEFAULT_ARCHS else []
-    candidates.append((arch,))
-    library = next((warp_cuda_library(archs) for archs in candidates if warp_cuda_library(archs).is_file()),
-                   None)
-    if library is None:
-        library = build_warp_cuda((arch,))
+    library = cached_build_for(arch) or build_warp_cuda((arch,))
     warp = cpu_path._import_bundled_warp()
     warp.config.kernel_cache_dir = str(library.parent.parent)
     load_dll = warp.build.load_dll

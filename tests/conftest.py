@@ -5,18 +5,26 @@ import os
 
 import pytest
 
+ALONGSIDE_FILES = ("tests/test_fill_expert.py", "tests/test_gpu_path.py")
 
-def pytest_collection_modifyitems(config, items):
-    """Two pytest workers (``-n 2 --dist loadgroup`` in pyproject.toml): the tests marked ``alongside`` run
-    on one, every other test runs on the other in its usual order, one at a time as before.
 
-    The Fill-v0 expert test (a single-core simulation of about 12 minutes, on that worker's own Ray cluster)
-    and the CUDA build check (a few minutes of compiling): beside the rest they no longer add their length
-    to the suite's, and the rest keeps its one-test-at-a-time load on its Ray cluster.
+def pytest_xdist_make_scheduler(config, log):
+    """Two pytest workers (``-n 2`` in pyproject.toml): the files in ALONGSIDE_FILES run on one, every
+    other test runs on the other in its usual order, one at a time as before.
+
+    Those files hold the Fill-v0 expert test (a single-core simulation of about 12 minutes, on that
+    worker's own Ray cluster) and the CUDA build check (minutes of compiling): beside the rest they no
+    longer add their length to the suite's, and the rest keeps its one-test-at-a-time load on its Ray
+    cluster. (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer
+    rename.)
     """
-    for item in items:
-        group = "alongside" if item.get_closest_marker("alongside") else "in-order"
-        item.add_marker(pytest.mark.xdist_group(group))
+    from xdist.scheduler import LoadScopeScheduling
+
+    class AlongsideScheduling(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return "alongside" if nodeid.split("::")[0] in ALONGSIDE_FILES else "in-order"
+
+    return AlongsideScheduling(config, log)
 
 
 @pytest.fixture(scope="module")

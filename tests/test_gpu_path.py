@@ -70,7 +70,6 @@ def test_no_toolkit_says_where_it_looked_and_what_to_install(tmp_path, monkeypat
 
 
 @pytest.mark.slow
-@pytest.mark.alongside
 def test_cuda_build_compiles_for_sm80_and_sm90_and_its_nvrtc_compiles_every_soft_body_kernel(tmp_path):
     toolkit = gpu_path.find_cuda_toolkit()  # the cuda-build extra's wheels, installed by deploy/setup.sh
     assert toolkit.version.startswith("13."), toolkit

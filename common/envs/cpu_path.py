@@ -145,16 +145,21 @@ NATIVE_SOURCE_PATCHES = [
 CPU_COMPILE_FLAGS = ["-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=1", "-fPIC", "--std=c++14"]
 
 
-def _patch_native_sources(native_dir: Path) -> None:
-    for name, old, new, _why in NATIVE_SOURCE_PATCHES:
+def apply_source_patches(native_dir: Path, patches, error: type[EnvError]) -> None:
+    """Apply (file, text found exactly once, replacement, why) patches to a copy of Warp's native dir."""
+    for name, old, new, _why in patches:
         path = native_dir / name
         text = path.read_text()
         if text.count(old) != 1:
-            raise CpuPathError(
+            raise error(
                 f"{name} does not look like mani-skill2 0.5.3's warp sources (patch anchor not found once); "
                 "reinstall mani-skill2==0.5.3"
             )
         path.write_text(text.replace(old, new))
+
+
+def _patch_native_sources(native_dir: Path) -> None:
+    apply_source_patches(native_dir, NATIVE_SOURCE_PATCHES, CpuPathError)
 
 
 def build_warp_cpu(force: bool = False) -> Path:
@@ -380,6 +385,21 @@ def _serialise_kernel_builds(module_class: type, cache_dir: Path) -> None:
     module_class.load = load_locked
 
 
+def redirect_core_library(warp: types.ModuleType, library: Path, before_load=None) -> None:
+    """Make Warp load ``library`` where it looks for the core it would have built into site-packages;
+    ``before_load()``, if given, runs first (the CUDA build preloads its NVRTC builtins)."""
+    load_dll = warp.build.load_dll
+
+    def load_our_core(dll_path):
+        if Path(dll_path).name == "warp.so" and Path(dll_path).parent.name == "bin":
+            if before_load is not None:
+                before_load()
+            return load_dll(str(library))
+        return load_dll(dll_path)
+
+    warp.build.load_dll = load_our_core
+
+
 INLINE = "static inline __attribute__((always_inline))"
 
 
@@ -400,14 +420,7 @@ def _patch_warp(warp: types.ModuleType) -> None:
     if not library.is_file():
         raise CpuPathError(f"ManiSkill2's Warp has no CPU build here yet; run {SETUP_COMMAND}")
     warp.config.kernel_cache_dir = str(warp_cpu_dir())
-    load_dll = warp.build.load_dll
-
-    def load_our_core(dll_path):
-        if Path(dll_path).name == "warp.so" and Path(dll_path).parent.name == "bin":
-            return load_dll(str(library))
-        return load_dll(dll_path)
-
-    warp.build.load_dll = load_our_core
+    redirect_core_library(warp, library)
     warp.build.build_dll = _compile_kernel_module
     _serialise_kernel_builds(warp.context.Module, warp_cpu_dir())
     _inline_cpu_templates(warp.codegen)

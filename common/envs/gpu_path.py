@@ -42,20 +42,22 @@ DEFAULT_ARCHS = (80, 90)
 NVRTC_DIR_FILE = "nvrtc-dir.txt"  # beside our warp.so: where the NVRTC it was linked against lives
 CUDA_BUILD_EXTRA = 'pip install -c deploy/constraints.txt -e ".[cuda-build]"'
 
-# (file, stock text, replacement): each stock text must occur exactly once in mani-skill2 0.5.3.
+# (file under native/, text that must appear exactly once, replacement, why)
 CUDA_PATCHES = (
-    ("warp.cu", 'dlopen("libcuda.so", RTLD_NOW)', 'dlopen("libcuda.so.1", RTLD_NOW)'),
+    ("warp.cu", 'dlopen("libcuda.so", RTLD_NOW)', 'dlopen("libcuda.so.1", RTLD_NOW)',
+     "driver-only containers have only the versioned name"),
     ("warp.cu", "cudaGraphInstantiate(&graph_exec, graph, NULL, NULL, 0)",
-     "cudaGraphInstantiateWithFlags(&graph_exec, graph, 0)"),
+     "cudaGraphInstantiateWithFlags(&graph_exec, graph, 0)",
+     "the five-argument form is gone since CUDA 12; the flags form means the same since CUDA 11.4"),
     ("warp.cu",
      "        if (count > 1) {\n"
      '          fprintf(stderr, "Found multiple visible CUDA devices. This is not supported. Please set the '
      'CUDA_VISIBLE_DEVICES environment variable before starting the process.");\n'
      "          exit(1);\n"
      "        }\n",
-     ""),
+     "",
+     "with several visible GPUs the first one is used (Ray pins actors that ask for a GPU)"),
 )
-
 
 class GpuPathError(EnvError):
     """The GPU build of ManiSkill2's Warp cannot be made or loaded; the message says what to install."""
@@ -155,13 +157,7 @@ def warp_cuda_library(archs: tuple[int, ...]) -> Path:
 
 
 def patch_cuda_sources(native_dir: Path) -> None:
-    for name, old, new in CUDA_PATCHES:
-        path = native_dir / name
-        text = path.read_text()
-        if text.count(old) != 1:
-            raise GpuPathError(f"{name} does not look like mani-skill2 0.5.3's warp sources (patch anchor "
-                               "not found once); reinstall mani-skill2==0.5.3")
-        path.write_text(text.replace(old, new))
+    cpu_path.apply_source_patches(native_dir, CUDA_PATCHES, GpuPathError)
 
 
 def _run(cmd: list[str]) -> None:
@@ -306,15 +302,7 @@ def activate_cuda() -> None:
     library = cached_build_for(arch) or build_warp_cuda((arch,))
     warp = cpu_path._import_bundled_warp()
     warp.config.kernel_cache_dir = str(library.parent.parent)
-    load_dll = warp.build.load_dll
-
-    def load_our_core(dll_path):
-        if Path(dll_path).name == "warp.so" and Path(dll_path).parent.name == "bin":
-            load_core(library)
-            return load_dll(str(library))
-        return load_dll(dll_path)
-
-    warp.build.load_dll = load_our_core
+    cpu_path.redirect_core_library(warp, library, before_load=lambda: load_core(library))
     drop_host_launchers(warp.codegen)
     cpu_path._serialise_kernel_builds(warp.context.Module, library.parent.parent)
     from mani_skill2.envs.mpm import base_env

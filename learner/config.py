@@ -7,6 +7,7 @@ finishes on a 2-core machine in about half an hour); ``configs/`` holds the pape
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -97,6 +98,25 @@ class MetricsSection:
             raise ValueError("host must not be empty (127.0.0.1 keeps the endpoint on this machine)")
 
 
+@dataclass
+class DataParallelSection:
+    """The ``[data_parallel]`` table: train on ``workers`` Ray Train workers with DDP instead of in the
+    driver (``learner.data_parallel``), for runs that outgrow one GPU. ``trainer.batch_size`` stays the
+    global batch, split over the workers, so the batches are those of a one-worker run."""
+
+    workers: int = 1  # 1: the driver process trains
+    cpus_per_worker: float = 1.0
+    # Ray Train restarts a failed worker group this many times; each restart resumes from latest.pt.
+    max_failures: int = 0
+
+    def __post_init__(self):
+        if self.workers < 1 or self.max_failures < 0:
+            raise ValueError(f"workers must be >= 1 and max_failures >= 0, got {self.workers}, "
+                             f"{self.max_failures}")
+        if not self.cpus_per_worker > 0 or not math.isfinite(self.cpus_per_worker):
+            raise ValueError(f"cpus_per_worker must be positive, got {self.cpus_per_worker}")
+
+
 def _quickstart_env() -> EnvConfig:
     return EnvConfig(task="PickCube-v0", n_points=256, sim_device="auto", goal_points=50)
 
@@ -129,6 +149,13 @@ class RunConfig:
     eval: EvalConfig = field(default_factory=_quickstart_eval)
     ray: RaySection = field(default_factory=RaySection)
     metrics: MetricsSection = field(default_factory=MetricsSection)
+    data_parallel: DataParallelSection = field(default_factory=DataParallelSection)
+
+    def __post_init__(self):
+        if self.trainer.batch_size < self.data_parallel.workers:
+            raise ConfigError(f"trainer.batch_size: {self.trainer.batch_size} cannot be split over "
+                              f"data_parallel.workers = {self.data_parallel.workers}; use at most "
+                              f"{self.trainer.batch_size} workers")
 
 
 def _merge(defaults: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:

@@ -30,7 +30,7 @@ from learner.config import RunConfig, describe_keys, load_run_config
 
 logger = logging.getLogger("learner")
 RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
-                  "eval.num_actors", "eval.max_actors")
+                  "eval.num_actors", "eval.max_actors", "data_parallel.workers")
 
 
 def start_metrics_endpoint(host: str, port: int) -> str:
@@ -97,6 +97,25 @@ def new_run_dir(config: RunConfig, explicit: str | None) -> Path:
     return Path(config.run.out_dir) / f"{config.run.name}-{stamp}"
 
 
+def train_here(config: RunConfig, run_dir: Path, resume: bool, created: bool) -> dict:
+    """The training loop in this process; returns the run's summary."""
+    from learner.run import Run
+
+    try:
+        run = Run(config, run_dir, resume=resume)
+    except USER_ERRORS:
+        if created:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    if config.metrics.enabled:
+        run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
+        print(f"[learner] metrics: {run.metrics_endpoint}", flush=True)
+    print(f"[learner] run directory: {run_dir}", flush=True)
+    for stop_signal in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop_signal, run.request_stop)
+    return run.execute(resume)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -128,30 +147,14 @@ def main(argv: list[str] | None = None) -> int:
         check_training_shards(config.env, Path(data.shards), verify=True)
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        if not args.resume:
-            write_atomically(RunFiles(run_dir).config, json.dumps(dataclasses.asdict(config), indent=1))
-        from learner.run import Run
+    if not args.resume:
+        write_atomically(RunFiles(run_dir).config, json.dumps(dataclasses.asdict(config), indent=1))
+    if config.data_parallel.workers > 1:
+        from learner.data_parallel import train_data_parallel
 
-        run = Run(config, run_dir, resume=bool(args.resume))
-    except USER_ERRORS:
-        if created:
-            shutil.rmtree(run_dir, ignore_errors=True)
-        raise
-    if config.metrics.enabled:
-        run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
-        print(f"[learner] metrics: {run.metrics_endpoint}", flush=True)
-    print(f"[learner] run directory: {run_dir}", flush=True)
-    for stop_signal in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(stop_signal, run.request_stop)
-    try:
-        if args.resume:
-            run.drop_rounds_after_checkpoint()
-            run.resubmit_unfinished()
-        run.train()
-        summary = run.finish()
-    finally:
-        run.close()
+        summary = train_data_parallel(config, run_dir, bool(args.resume), created)
+    else:
+        summary = train_here(config, run_dir, bool(args.resume), created)
     from evaluator.report import write_report
 
     report = write_report(run_dir)

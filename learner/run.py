@@ -67,6 +67,16 @@ def torch_device(requested: str) -> str:
     return requested
 
 
+def new_or_resumed_trainer(config: RunConfig, source, device: str, latest: Path | None, trainer_type=None):
+    """A fresh trainer for the run, or the one ``latest`` saved (``trainer_type``: a Trainer subclass)."""
+    from learner.trainer import Trainer
+
+    trainer_type = trainer_type or Trainer
+    if latest is not None:
+        return trainer_type.load(latest, source, device)
+    return trainer_type(config.trainer, config.policy, source, device, config.run.seed)
+
+
 def ray_evaluator(config: RunConfig, files: RunFiles, spec: PolicySpec) -> EvaluationService:
     """The evaluator on the Ray cluster, with its env actor pool and ``eval.jsonl``."""
     from common.config import to_dict
@@ -79,11 +89,10 @@ class Run:
     """One training run: its directory, trainer, evaluator and controller, and the loop tying them."""
 
     def __init__(self, config: RunConfig, run_dir: Path, resume: bool, *, source=None,
-                 evaluator_factory=ray_evaluator):
+                 evaluator_factory=ray_evaluator, trainer_factory=None, device: str | None = None):
         from actors.env_actor import state_dict_to_numpy
         from common.config import to_dict
         from learner.data import open_training_source
-        from learner.trainer import Trainer
 
         self.started = time.perf_counter()
         self.config = config
@@ -93,13 +102,11 @@ class Run:
             for stale in sweep_temp_files(folder):
                 logger.warning("removed %s, left by a write that a kill interrupted", stale)
         self._to_numpy = state_dict_to_numpy
-        device = torch_device(config.run.device)
+        device = device or torch_device(config.run.device)
         self.source = source if source is not None else open_training_source(
             config.env, Path(config.data.shards), config.run.seed, config.data)
-        if resume and self.files.latest.is_file():
-            self.trainer = Trainer.load(self.files.latest, self.source, device)
-        else:
-            self.trainer = Trainer(config.trainer, config.policy, self.source, device, config.run.seed)
+        latest = self.files.latest if resume and self.files.latest.is_file() else None
+        self.trainer = (trainer_factory or new_or_resumed_trainer)(config, self.source, device, latest)
         self.trainer.metadata = {"env": to_dict(config.env)}
         self.controller = Controller.resume(config.controller, config.trainer.batch_size,
                                             config.trainer.updates_per_round, self.files.controller_log)
@@ -141,11 +148,13 @@ class Run:
 
     def request_stop(self, signum: int, _frame) -> None:
         """First Ctrl-C / SIGTERM: stop after the current round; a second one interrupts at once."""
-        self.stop_signal = signal.Signals(signum).name
-        self.progress.message(f"[learner] {self.stop_signal}: stopping after this round (again to interrupt "
-                              "now)")
+        self.stop_after_round(signal.Signals(signum).name)
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    def stop_after_round(self, signal_name: str) -> None:
+        self.stop_signal = signal_name
+        self.progress.message(f"[learner] {signal_name}: stopping after this round (again to interrupt now)")
 
     def save_state(self) -> None:
         self.state.timing = self.timing()
@@ -372,6 +381,17 @@ class Run:
         }
         write_atomically(self.files.summary, json.dumps(summary, indent=1))
         return summary
+
+    def execute(self, resume: bool) -> dict[str, Any]:
+        """The whole run from here: pick up after a crash, train, write the summary, release the actors."""
+        try:
+            if resume:
+                self.drop_rounds_after_checkpoint()
+                self.resubmit_unfinished()
+            self.train()
+            return self.finish()
+        finally:
+            self.close()
 
     def close(self) -> None:
         self.evaluator.close()

@@ -216,14 +216,17 @@ class Trainer:
             key: torch.from_numpy(value).to(self.device, non_blocking=True) for key, value in batch.items()
         }
 
-    def update(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """One gradient step of BC on ``batch``; returns the detached loss (no device sync)."""
+    def update(self, batch: dict[str, torch.Tensor], loss_scale: float = 1.0) -> torch.Tensor:
+        """One gradient step of BC on ``batch``; returns the detached loss times ``loss_scale`` (no device
+        sync). A data-parallel rank scales its part's loss so that the ranks' averaged gradient is the
+        gradient of the whole batch's mean."""
         with self._autocast():
             mean = self.train_forward(batch)
         if self.loss_weights is None:
             loss = F.mse_loss(mean.float(), batch["action"])
         else:
             loss = (torch.square(mean.float() - batch["action"]) * self.loss_weights).mean()
+        loss = loss * loss_scale
         if self.config.lr_schedule != "constant":
             for group in self.optimizer.param_groups:
                 group["lr"] = self.learning_rate(self.step) * group.get("lr_scale", 1.0)
@@ -232,15 +235,26 @@ class Trainer:
         self.optimizer.step()
         return loss.detach()
 
-    def train_round(self) -> RoundStats:
+    def train_updates(self) -> float:
+        """``updates_per_round`` gradient steps; returns their mean training loss."""
         self.policy.train()
         loss_sum = torch.zeros((), device=self.device)
-        start = time.perf_counter()
         for _ in range(self.updates_per_round):
-            batch = self.to_device(self.source.train_batch(self.batch_size, self.step))
-            loss_sum += self.update(batch)
+            batch, loss_scale = self.step_batch()
+            loss_sum += self.update(self.to_device(batch), loss_scale)
             self.step += 1
-        train_loss = loss_sum.item() / self.updates_per_round  # .item() waits for the device to finish
+        return self.round_loss(loss_sum)
+
+    def step_batch(self) -> tuple[dict[str, np.ndarray], float]:
+        """The batch this trainer trains on at the current step, and its loss scale."""
+        return self.source.train_batch(self.batch_size, self.step), 1.0
+
+    def round_loss(self, loss_sum: torch.Tensor) -> float:
+        return loss_sum.item() / self.updates_per_round  # .item() waits for the device to finish
+
+    def train_round(self) -> RoundStats:
+        start = time.perf_counter()
+        train_loss = self.train_updates()
         seconds = time.perf_counter() - start
         stats = RoundStats(
             step=self.step,

@@ -83,6 +83,25 @@ def test_prometheus_keeps_its_database_off_the_shared_file_system():
     assert paths and all(not path.startswith(tuple(shared)) for path in paths), paths
 
 
+def test_ray_and_grafana_sdk_are_pinned_to_one_version_everywhere():
+    """The manifests' rayVersion, the package's requirement and the constraints name one Ray (the cluster
+    YAML's auth_mode needs 2.61; Ray 2.58's schema rejects it)."""
+    import tomllib
+
+    requirements = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    pins = dict(line.split("==", 1) for line in (DEPLOY / "constraints.txt").read_text().splitlines()
+                if "==" in line and not line.startswith("#"))
+    ray_requirement = next(r for r in requirements if r.startswith("ray["))
+    ray_version = ray_requirement.split("==", 1)[1]
+    assert ray_version == pins["ray"] == "2.61.0"
+    grafana = next(r for r in requirements if r.startswith("grafana-foundation-sdk"))
+    assert grafana.split("==", 1)[1] == pins["grafana_foundation_sdk"]
+    documents = kuberay_documents()
+    assert documents["RayCluster/gp2e"]["spec"]["rayVersion"] == ray_version
+    rayjobs = [d for d in documents.values() if d["kind"] == "RayJob"]
+    assert rayjobs and all(str(d["spec"]["rayClusterSpec"]["rayVersion"]) == ray_version for d in rayjobs)
+
+
 def test_raycluster_has_head_cpu_and_gpu_worker_groups_and_token_auth():
     cluster = ray_cluster()
     assert cluster["apiVersion"] == "ray.io/v1" and cluster["kind"] == "RayCluster"

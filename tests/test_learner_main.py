@@ -28,6 +28,27 @@ def learner(*args, timeout=900, **kwargs):
                           text=True, timeout=timeout, **kwargs)
 
 
+def ctrl_c_once(args, log_path, ready, never_ready: str, wait_seconds: float = 600) -> tuple[int, str]:
+    """Start ``learner.main args``, press Ctrl-C once ``ready()`` holds, and return its exit code and
+    output after it has stopped by itself."""
+    with open(log_path, "w") as log:
+        process = subprocess.Popen([sys.executable, "-m", "learner.main", *args], cwd=REPO, stdout=log,
+                                   stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + wait_seconds
+        while not ready():
+            assert time.monotonic() < deadline, never_ready
+            assert process.poll() is None, log_path.read_text()[-3000:]
+            time.sleep(0.5)
+        os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends: the whole group
+        process.wait(timeout=600)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    return process.returncode, log_path.read_text()
+
+
 @pytest.mark.parametrize("override, key", [
     ("trainer.bogus=1", "trainer.bogus"),
     ("env.task=Fly-v0", "env.task"),
@@ -152,24 +173,10 @@ def test_ctrl_c_stops_after_the_round_and_the_run_resumes(canary_shards, tmp_pat
     args = ["--run-dir", str(run_dir), "--set", f"data.shards={canary_shards}", *SMALL_RUN,
             "--set", "run.max_steps=100000", "--set", "controller.patience=100",
             "--set", "controller.min_evals=100", "--set", "controller.stage_one_max_steps=100000"]
-    log_path = tmp_path / "learner.log"
-    with open(log_path, "w") as log:
-        process = subprocess.Popen([sys.executable, "-m", "learner.main", *args], cwd=REPO, stdout=log,
-                                   stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        deadline = time.monotonic() + 600
-        while not read_jsonl(RunFiles(run_dir).controller_log):
-            assert time.monotonic() < deadline, "the run never finished an evaluation"
-            assert process.poll() is None, log_path.read_text()[-3000:]
-            time.sleep(0.5)
-        os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends: the whole group
-        process.wait(timeout=300)
-    finally:
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-    output = log_path.read_text()
-    assert process.returncode == 0, output[-3000:]
+    returncode, output = ctrl_c_once(args, tmp_path / "learner.log",
+                                     lambda: bool(read_jsonl(RunFiles(run_dir).controller_log)),
+                                     "the run never finished an evaluation")
+    assert returncode == 0, output[-3000:]
     assert "SIGINT: stopping after this round" in output
     summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["stopped_by_signal"] == "SIGINT" and summary["best_checkpoint"] == "best.pt"

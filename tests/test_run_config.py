@@ -25,6 +25,9 @@ from learner.config import load_run_config
     ("data.split_seed=-1", "split_seed"),
     ("run.torch_threads=-1", "torch_threads"),
     ("run.seed=-1", "seed"),
+    ("data_parallel.workers=0", "workers"),
+    ("data_parallel.cpus_per_worker=nan", "cpus_per_worker"),
+    ("data_parallel.workers=65", "trainer.batch_size"),
 ])
 def test_bad_value_is_refused_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key):

@@ -104,8 +104,9 @@ def build_figure(run: RunRecords):
                       f"reloaded v{decision['decision']['reload_version']})")
         for axes in (success_axes, loss_axes):
             axes.axvline(switch_step, color="tab:orange", linestyle="--", linewidth=1.5, label=label)
-    success_axes.legend(loc="best", fontsize=8)
-    loss_axes.legend(loc="best", fontsize=8)
+    for axes in (success_axes, loss_axes):
+        if axes.get_legend_handles_labels()[0]:  # a run stopped before its first evaluation has none
+            axes.legend(loc="best", fontsize=8)
     figure.suptitle(f"{run.method} on {run.task}: {run.run_dir.name}")
     figure.tight_layout()
     return figure

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
+from common.jsonl import read_jsonl
 from common.run_files import RunFiles
 from evaluator import report
 from evaluator.stats import wilson_interval
@@ -158,6 +159,16 @@ def test_unfinished_run_is_reported_from_its_logs(run_dir, tmp_path):
     text = paths["markdown"].read_text()
     assert "has not finished" in text
     assert len(markdown_rows(text, EVALUATION_ROWS)) == len(SUCCESSES)
+
+
+def test_a_run_stopped_before_its_first_evaluation_is_reported_without_warnings(run_dir, tmp_path, recwarn):
+    for path in (RunFiles(run_dir).eval_log, RunFiles(run_dir).controller_log, RunFiles(run_dir).summary):
+        path.unlink()
+    stage_one = [record for record in read_jsonl(RunFiles(run_dir).train_log) if record["stage"] == 1]
+    write_jsonl(RunFiles(run_dir).train_log, stage_one)
+    paths = report.write_report(run_dir, tmp_path / "out")
+    assert paths["png"].is_file() and "has not finished" in paths["markdown"].read_text()
+    assert not [str(warning.message) for warning in recwarn if "legend" in str(warning.message)]
 
 
 def test_not_a_run_dir_is_one_line_and_exit_2(tmp_path):

@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import logging
 import shutil
 import signal
 import threading
@@ -39,7 +38,6 @@ from common.run_files import RunFiles
 from learner.config import RunConfig
 from learner.trainer import Trainer
 
-logger = logging.getLogger("learner")
 # Followers wait on the channel while rank 0 waits for evaluations at a stage's budget, which on a
 # soft-body task can take longer than torch's default 30 minutes.
 COMMAND_TIMEOUT = datetime.timedelta(days=7)
@@ -116,8 +114,7 @@ class DataParallelTrainer(Trainer):
 
     def take_shared_state(self, state: dict[str, Any]) -> None:
         self.policy.load_state_dict(state["model"])
-        self.optimizer = self._new_optimizer()
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(state["optimizer"])  # replaces its whole state, as after a reset
         self.stage = state["stage"]
 
     def set_stage(self, stage: int, batch_size: int, updates_per_round: int, reset_optimizer: bool) -> None:

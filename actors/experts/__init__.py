@@ -9,6 +9,7 @@ from common.config import ConfigError
 _EXPERTS = {
     "PickCube-v0": "actors.experts.pick_cube:PickCubeExpert",
     "Fill-v0": "actors.experts.fill:FillExpert",
+    "Hang-v0": "actors.experts.hang:HangExpert",
 }
 EXPERT_TASKS = tuple(_EXPERTS)
 

@@ -1,0 +1,69 @@
+"""Expert demo generation per step against the env's own step cost, side by side in one process.
+
+For each task, one expert episode is recorded exactly as ``actors.generate`` records it (RecordEpisode,
+``pd_joint_pos``, no observations), then the same env steps the same number of times with the arm held
+still, which costs the simulation alone. The ratio is what the expert's planning (IK, reading
+particles) and the recorder add. Target (issue 14): generation within 2x the env's step cost. This is a
+benchmark: it prints, it does not assert.
+
+    .venv/bin/python -m benchmarks.expert_generation [--tasks Hang-v0] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from actors.experts import EXPERT_TASKS, make_expert
+from actors.experts.base import SOURCE_CONTROL_MODE, record_episode
+from common.envs import EnvConfig, make_raw_env
+
+TARGET_RATIO = 2.0
+
+
+def time_task(task: str, seed: int) -> tuple[int, bool, float, float]:
+    """(episode steps, success, generation seconds per step, plain env seconds per step, held still)."""
+    env = make_raw_env(EnvConfig(task=task, control_mode=SOURCE_CONTROL_MODE, sim_device="cpu"),
+                       obs_mode="none")
+    try:
+        recorded = record_episode(env, make_expert(task), seed)
+        outcome = recorded.outcome
+        env.reset(seed=seed)
+        held = _hold_still(env)
+        started = time.perf_counter()
+        for _ in range(outcome.n_steps):
+            env.step(held)
+        plain = (time.perf_counter() - started) / outcome.n_steps
+    finally:
+        env.close()
+    return outcome.n_steps, outcome.success, outcome.seconds / outcome.n_steps, plain
+
+
+def _hold_still(env) -> np.ndarray:
+    """The pd_joint_pos action that keeps the arm where it is (and an open gripper, where there is one)."""
+    agent = env.unwrapped.agent
+    arm = agent.robot.get_qpos()[agent.controller.controllers["arm"].joint_indices]
+    held = np.ones(env.action_space.shape, dtype=np.float32)
+    held[: len(arm)] = arm
+    return held
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=list(EXPERT_TASKS), choices=EXPERT_TASKS)
+    parser.add_argument("--seed", type=int, default=0, help="the episode's seed")
+    args = parser.parse_args()
+    rows = [(task, *time_task(task, args.seed)) for task in args.tasks]
+    print(f"\n{'task':<13} {'steps':>5} {'success':>7} {'generate s/step':>15} {'env s/step':>10} "
+          f"{'ratio':>6}  target <= {TARGET_RATIO}")
+    for task, steps, success, generate, plain in rows:
+        ratio = generate / plain
+        verdict = "PASS" if ratio <= TARGET_RATIO else "MISS"
+        print(f"{task:<13} {steps:5d} {success!s:>7} {generate:15.3f} {plain:10.3f} {ratio:6.2f}  "
+              f"{verdict}")
+
+
+if __name__ == "__main__":
+    main()

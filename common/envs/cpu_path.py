@@ -74,10 +74,11 @@ def _installed_warp_dir() -> Path:
     return Path(spec.origin).parent / "warp"
 
 
-def _run(cmd: list[str]) -> None:
+def run_build_step(cmd: list[str], error: type[EnvError] = CpuPathError) -> None:
+    """Run one compiler or linker command of a native build; ``error`` with its output's tail if it fails."""
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
-        raise CpuPathError(f"{' '.join(cmd[:2])} failed:\n{result.stderr[-4000:]}")
+        raise error(f"{Path(cmd[0]).name} failed:\n{(result.stderr or result.stdout)[-4000:]}")
 
 
 def _publish_dir(staging: Path, target: Path) -> None:
@@ -101,8 +102,8 @@ def build_vulkan_layer(force: bool = False) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=".vulkan-layer-"))
     library = staging / "libgp2e_external_semaphore_shim.so"
-    _run(["gcc", "-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wl,-Bsymbolic",
-          "-o", str(library), str(SHIM_SOURCE)])
+    run_build_step(["gcc", "-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wl,-Bsymbolic",
+                    "-o", str(library), str(SHIM_SOURCE)])
     manifest = (
         "{\n"
         '  "file_format_version": "1.1.2",\n'
@@ -176,10 +177,10 @@ def build_warp_cpu(force: bool = False) -> Path:
     shutil.copytree(_installed_warp_dir() / "native", staging_native)
     _patch_native_sources(staging_native)
     object_file = staging_native / "warp.cpp.o"
-    _run(["g++", *CPU_COMPILE_FLAGS, f"-I{staging_native}", "-c", str(staging_native / "warp.cpp"),
-          "-o", str(object_file)])
+    run_build_step(["g++", *CPU_COMPILE_FLAGS, f"-I{staging_native}", "-c",
+                    str(staging_native / "warp.cpp"), "-o", str(object_file)])
     staging_lib = root / ".warp.so.partial"
-    _run(["g++", "-shared", "-o", str(staging_lib), str(object_file)])
+    run_build_step(["g++", "-shared", "-o", str(staging_lib), str(object_file)])
     object_file.unlink()
     _publish_dir(staging_native, root / "native")
     library.parent.mkdir(parents=True, exist_ok=True)
@@ -356,9 +357,9 @@ def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify
     if verify_fp:
         flags.append("-DWP_VERIFY_FP")
     object_file = f"{cpp_path}.o"
-    _run(["g++", *flags, f"-I{native_dir}", "-c", str(cpp_path), "-o", object_file])
+    run_build_step(["g++", *flags, f"-I{native_dir}", "-c", str(cpp_path), "-o", object_file])
     partial = f"{dll_path}.partial"
-    _run(["g++", "-shared", "-o", partial, object_file])
+    run_build_step(["g++", "-shared", "-o", partial, object_file])
     os.replace(partial, dll_path)
 
 

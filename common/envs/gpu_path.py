@@ -160,12 +160,6 @@ def patch_cuda_sources(native_dir: Path) -> None:
     cpu_path.apply_source_patches(native_dir, CUDA_PATCHES, GpuPathError)
 
 
-def _run(cmd: list[str]) -> None:
-    result = subprocess.run(cmd, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise GpuPathError(f"{Path(cmd[0]).name} failed:\n{(result.stderr or result.stdout)[-4000:]}")
-
-
 def build_warp_cuda(archs: tuple[int, ...] = DEFAULT_ARCHS, toolkit: CudaToolkit | None = None,
                     force: bool = False) -> Path:
     """Build Warp's core library with CUDA for ``archs`` from a patched copy of the installed sources."""
@@ -183,16 +177,17 @@ def build_warp_cuda(archs: tuple[int, ...] = DEFAULT_ARCHS, toolkit: CudaToolkit
         shutil.copytree(cpu_path._installed_warp_dir() / "native", native)
         patch_cuda_sources(native)
         cu_object, cpp_object = staging / "warp.cu.o", staging / "warp.cpp.o"
-        _run([str(toolkit.nvcc), "-O3", "--compiler-options", "-fPIC", *gencode_flags(archs),
-              "--use_fast_math", "-DWP_CUDA", f"-I{native}", "-o", str(cu_object), "-c",
-              str(native / "warp.cu")])
-        _run(["g++", "-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=0", "-fPIC", "--std=c++14",
-              f"-I{native}", "-c", str(native / "warp.cpp"), "-o", str(cpp_object)])
+        build = cpu_path.run_build_step
+        build([str(toolkit.nvcc), "-O3", "--compiler-options", "-fPIC", *gencode_flags(archs),
+               "--use_fast_math", "-DWP_CUDA", f"-I{native}", "-o", str(cu_object), "-c",
+               str(native / "warp.cu")], GpuPathError)
+        build(["g++", "-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=0", "-fPIC", "--std=c++14",
+               f"-I{native}", "-c", str(native / "warp.cpp"), "-o", str(cpp_object)], GpuPathError)
         nvrtc = toolkit.nvrtc_library()
         partial = staging / "warp.so"
-        _run(["g++", "-shared", f"-Wl,-rpath,{nvrtc.parent}", "-o", str(partial), str(cpp_object),
-              str(cu_object), f"-L{toolkit.lib_dir}", "-lcudart_static", f"-l:{nvrtc.name}", "-lpthread",
-              "-ldl", "-lrt"])
+        build(["g++", "-shared", f"-Wl,-rpath,{nvrtc.parent}", "-o", str(partial), str(cpp_object),
+               str(cu_object), f"-L{toolkit.lib_dir}", "-lcudart_static", f"-l:{nvrtc.name}", "-lpthread",
+               "-ldl", "-lrt"], GpuPathError)
         library.parent.mkdir(parents=True, exist_ok=True)
         write_nvrtc_dir(library, nvrtc.parent)
         os.replace(partial, library)

@@ -9,8 +9,10 @@ it keeps the bends it is given. Lifted, its long end (30-100 %) hangs straight d
    along the rod (then it stays on the held point's side of it);
 2. carries the held point over the rod to ``far_offset`` past it: the hanging long end catches on the
    rod and is dragged over it, while the short end passes above;
-3. lowers the held point on the far side, opens the gripper, backs the empty hand away and up, and holds
-   still while the rope settles on the rod, long end on the near side, short end on the far side.
+3. lowers the held point on the far side and opens the gripper, then holds still while the rope settles
+   on the rod, long end on the near side, short end on the far side. The open hand stays: the rope
+   sticks to the fingers a little, and pulling them away makes the far side fall and swing under the
+   rod, across the sign that success reads.
 The rod's pose and the rope's particles are privileged state; the demos record only actions and states.
 """
 
@@ -39,8 +41,6 @@ class HangExpert:
     release_height: float = -0.06  # TCP height relative to the rod's centre where the rope is let go
     move_step: float = 0.008
     lower_step: float = 0.004
-    release_steps: int = 8
-    retreat: float = 0.05  # the empty hand backs away along the normal and up by this much
 
     def actions(self, env) -> Iterator[np.ndarray]:
         base = env.unwrapped
@@ -61,11 +61,7 @@ class HangExpert:
                            ((turned, carried), self.move_step), ((carried, laid), self.lower_step)):
             for target in ik.follow(interpolate(*path, step)):
                 yield np.r_[target, GRIPPER_CLOSED]
-        for _ in range(self.release_steps):
-            yield np.r_[ik.command, GRIPPER_OPEN]
-        away = sapien.Pose(laid.p + self.retreat * np.r_[normal[:2], 1.0], q)
-        for target in ik.follow(interpolate(laid, away, self.lower_step)):
-            yield np.r_[target, GRIPPER_OPEN]
+        yield np.r_[ik.command, GRIPPER_OPEN]
 
     @staticmethod
     def _long_end_direction(base) -> np.ndarray:

@@ -1,10 +1,10 @@
 """Expert demo generation per step against the env's own step cost, side by side in one process.
 
 For each task, one expert episode is recorded exactly as ``actors.generate`` records it (RecordEpisode,
-``pd_joint_pos``, no observations), then the same env steps the same number of times with the arm held
-still, which costs the simulation alone. The ratio is what the expert's planning (IK, reading
-particles) and the recorder add. Target (issue 14): generation within 2x the env's step cost. This is a
-benchmark: it prints, it does not assert.
+``pd_joint_pos``, no observations), then the same env steps ``--plain-steps`` times from the same reset
+with the arm held still, which costs the simulation alone. The ratio is what the expert's planning (IK,
+reading particles) and the recorder add. Target (issue 14): generation within 2x the env's step cost.
+This is a benchmark: it prints, it does not assert.
 
     .venv/bin/python -m benchmarks.expert_generation [--tasks Hang-v0] [--seed 0]
 """
@@ -23,8 +23,8 @@ from common.envs import EnvConfig, make_raw_env
 TARGET_RATIO = 2.0
 
 
-def time_task(task: str, seed: int) -> tuple[int, bool, float, float]:
-    """(episode steps, success, generation seconds per step, plain env seconds per step, held still)."""
+def time_task(task: str, seed: int, plain_steps: int) -> tuple[int, bool, float, float]:
+    """(episode steps, success, generation seconds per step, plain env seconds per step)."""
     env = make_raw_env(EnvConfig(task=task, control_mode=SOURCE_CONTROL_MODE, sim_device="cpu"),
                        obs_mode="none")
     try:
@@ -33,9 +33,9 @@ def time_task(task: str, seed: int) -> tuple[int, bool, float, float]:
         env.reset(seed=seed)
         held = _hold_still(env)
         started = time.perf_counter()
-        for _ in range(outcome.n_steps):
+        for _ in range(plain_steps):
             env.step(held)
-        plain = (time.perf_counter() - started) / outcome.n_steps
+        plain = (time.perf_counter() - started) / plain_steps
     finally:
         env.close()
     return outcome.n_steps, outcome.success, outcome.seconds / outcome.n_steps, plain
@@ -54,8 +54,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(EXPERT_TASKS), choices=EXPERT_TASKS)
     parser.add_argument("--seed", type=int, default=0, help="the episode's seed")
+    parser.add_argument("--plain-steps", type=int, default=30, help="steps timed without the expert")
     args = parser.parse_args()
-    rows = [(task, *time_task(task, args.seed)) for task in args.tasks]
+    rows = [(task, *time_task(task, args.seed, args.plain_steps)) for task in args.tasks]
     print(f"\n{'task':<13} {'steps':>5} {'success':>7} {'generate s/step':>15} {'env s/step':>10} "
           f"{'ratio':>6}  target <= {TARGET_RATIO}")
     for task, steps, success, generate, plain in rows:

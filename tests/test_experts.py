@@ -165,3 +165,15 @@ def test_crash_between_the_final_renames_is_finished_by_a_rerun(ray_cluster, tmp
     with h5py.File(out / "trajectory.h5", "r") as h5:
         assert list(h5) == ["traj_0"]
     assert json.loads((out / "trajectory.json").read_text())["episodes"][0]["episode_id"] == 0
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.7, -0.7, 2.5, -2.5])
+def test_hang_turn_angle_maps_one_horizontal_direction_onto_another(angle) -> None:
+    """The Hang expert turns the rope's axis by this angle: a wrong sign would lay it across the rod."""
+    from transforms3d.axangles import axangle2mat
+
+    from actors.experts.hang import _signed_angle
+
+    a = np.array([np.cos(0.3), np.sin(0.3)])
+    b = (axangle2mat([0.0, 0.0, 1.0], angle) @ np.r_[a, 0.0])[:2]
+    assert _signed_angle(a, b) == pytest.approx(angle)

@@ -5,7 +5,7 @@ ends on opposite sides of the rod (along the rod's horizontal normal), the rope'
 above the rod, both ends below it and off the table, open fingers and a still rope. The rope is plastic:
 it keeps the bends it is given. Lifted, its long end (30-100 %) hangs straight down while the short end
 (0-30 %) keeps pointing sideways, about 5 cm out. So the expert
-1. lifts the held point ``clearance`` above the rod and turns the hand so that the short end points
+1. lifts the held point ``clearance`` above the rod while turning the hand so that the short end points
    along the rod (then it stays on the held point's side of it);
 2. carries the held point over the rod to ``far_offset`` past it: the hanging long end catches on the
    rod and is dragged over it, while the short end passes above;
@@ -37,10 +37,12 @@ class HangExpert:
 
     task: str = "Hang-v0"
     clearance: float = 0.09  # TCP height above the rod while carrying: the long end catches, the short clears
-    far_offset: float = 0.05  # how far past the rod (along its normal) the held point is carried
-    release_height: float = -0.06  # TCP height relative to the rod's centre where the rope is let go
+    far_offset: float = 0.06  # how far past the rod (along its normal) the held point is carried
+    # TCP height relative to the rod's centre where the rope is let go: low enough that the opening
+    # fingers pass under the rod instead of butting against it.
+    release_height: float = -0.075
     move_step: float = 0.008
-    lower_step: float = 0.004
+    lower_step: float = 0.006
 
     def actions(self, env) -> Iterator[np.ndarray]:
         base = env.unwrapped
@@ -48,17 +50,17 @@ class HangExpert:
         start = ik.link_pose()
         rod = base.rod.pose
         normal = rod.to_transformation_matrix()[:3, 1].astype(np.float64)
-        # Turn the rope's axis from the long end's direction onto the rod's axis: a quarter turn past the
-        # normal, the way that takes the wrist's last joint away from its limit.
-        turn = axangle2quat(VERTICAL, _signed_angle(self._long_end_direction(base), normal[:2]) + np.pi / 2)
+        # Turn the rope's axis from the long end's direction onto the rod's axis: either quarter turn past
+        # the normal will do, so the shorter one (at most 90 degrees, far from the wrist's limits).
+        to_normal = _signed_angle(self._long_end_direction(base), normal[:2])
+        turn = axangle2quat(VERTICAL, min(to_normal + np.pi / 2, to_normal - np.pi / 2, key=abs))
         q = qmult(turn, start.q)
-        lifted = sapien.Pose([start.p[0], start.p[1], rod.p[2] + self.clearance], start.q)
-        turned = sapien.Pose(lifted.p, q)
+        lifted = sapien.Pose([start.p[0], start.p[1], rod.p[2] + self.clearance], q)
         past = rod.p + self.far_offset * normal
         carried = sapien.Pose([past[0], past[1], lifted.p[2]], q)
         laid = sapien.Pose([past[0], past[1], rod.p[2] + self.release_height], q)
-        for path, step in (((start, lifted), self.move_step), ((lifted, turned), self.move_step),
-                           ((turned, carried), self.move_step), ((carried, laid), self.lower_step)):
+        for path, step in (((start, lifted), self.move_step), ((lifted, carried), self.move_step),
+                           ((carried, laid), self.lower_step)):
             for target in ik.follow(interpolate(*path, step)):
                 yield np.r_[target, GRIPPER_CLOSED]
         yield np.r_[ik.command, GRIPPER_OPEN]

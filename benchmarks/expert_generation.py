@@ -16,20 +16,21 @@ import time
 
 import numpy as np
 
-from actors.experts import EXPERT_TASKS, make_expert
-from actors.experts.base import SOURCE_CONTROL_MODE, record_episode
-from common.envs import EnvConfig, make_raw_env
+from actors.experts import EXPERT_TASKS
+from actors.generate import ExpertWorker
 
 TARGET_RATIO = 2.0
 
 
 def time_task(task: str, seed: int, plain_steps: int) -> tuple[int, bool, float, float]:
     """(episode steps, success, generation seconds per step, plain env seconds per step)."""
-    env = make_raw_env(EnvConfig(task=task, control_mode=SOURCE_CONTROL_MODE, sim_device="cpu"),
-                       obs_mode="none")
+    worker = ExpertWorker(task, "cpu", max_steps=None, keep_failed=False)
+    _, error = worker.start()
+    if error:
+        raise SystemExit(f"error: {error}")
+    env = worker.env
     try:
-        recorded = record_episode(env, make_expert(task), seed)
-        outcome = recorded.outcome
+        outcome = worker.run(seed).outcome
         env.reset(seed=seed)
         held = _hold_still(env)
         started = time.perf_counter()

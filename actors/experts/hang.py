@@ -25,9 +25,8 @@ import numpy as np
 import sapien.core as sapien
 from transforms3d.quaternions import axangle2quat, qmult
 
-from actors.experts.motion import ArmIK, interpolate
+from actors.experts.motion import GRIPPER_CLOSED, GRIPPER_OPEN, ArmIK, interpolate
 
-GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0  # normalised pd_joint_pos gripper targets
 VERTICAL = np.array([0.0, 0.0, 1.0])
 
 

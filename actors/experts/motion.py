@@ -18,6 +18,7 @@ from transforms3d.quaternions import qinverse, qmult, quat2axangle
 # At 20 Hz the PD joints lag their target by about twice the per-step motion, so a delta action is about
 # 3x the step; 0.025 rad keeps converted pd_joint_delta_pos actions inside the 0.1 rad limit, unclipped.
 MAX_JOINT_STEP = 0.025
+GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0  # normalised pd_joint_pos gripper targets
 
 
 class IKError(RuntimeError):

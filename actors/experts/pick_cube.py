@@ -15,9 +15,8 @@ import numpy as np
 import sapien.core as sapien
 from transforms3d.quaternions import axangle2quat, qmult
 
-from actors.experts.motion import ArmIK, IKError, interpolate
+from actors.experts.motion import GRIPPER_CLOSED, GRIPPER_OPEN, ArmIK, IKError, interpolate
 
-GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0  # normalised pd_joint_pos gripper targets
 PITCH_CANDIDATES = (0.0, 0.3, -0.3, 0.6, -0.6, 0.9, -0.9)  # rad, tried in order for the goal pose
 
 

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-ALONGSIDE_FILES = ("tests/test_fill_expert.py", "tests/test_gpu_path.py", "tests/test_data_parallel.py",
+ALONGSIDE_FILES = ("tests/test_fill_expert.py", "tests/test_data_parallel.py",
                    "tests/test_soft_body_tasks.py")
 
 
@@ -14,11 +14,12 @@ def pytest_xdist_make_scheduler(config, log):
     other test runs on the other in its usual order, one at a time as before.
 
     Those files hold the Fill-v0 expert test (a single-core simulation of about 12 minutes, on that
-    worker's own Ray cluster), the CUDA build check (minutes of compiling), the data-parallel runs
-    (three short learner runs, each on a Ray of its own) and the soft-body tasks through learner.main
-    (a Hang-v0 expert demo is minutes of simulation): beside the rest they no longer add their length
-    to the suite's, and the rest keeps its one-test-at-a-time load on its Ray
-    cluster. (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer
+    worker's own Ray cluster), the data-parallel runs (three short learner runs, each on a Ray of its
+    own) and the soft-body tasks through learner.main (a Hang-v0 expert demo and its conversion are
+    about 15 minutes of simulation): beside the rest they no longer add their length to the suite's,
+    and the rest keeps its one-test-at-a-time load on its Ray cluster. The two workers' shares are
+    about equal (CI at 5132dd9 took 46.5 min with the CUDA build check here as well, so it moved to the
+    other worker). (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer
     rename.)
     """
     from xdist.scheduler import LoadScopeScheduling

@@ -4,8 +4,9 @@ scripted demo generated (``actors.generate``) and converted, a few training step
 The demo's seed is one the expert succeeds on: the test is about the task's path through the service,
 the expert's success rate is measured in docs/experts.md.
 
-The Hang-v0 demo alone is about 150 simulator steps of about 1.5 s each here, so these tests run on the
-second pytest worker, beside the rest of the suite (``ALONGSIDE_FILES`` in conftest.py).
+The Hang-v0 demo is about 200 simulator steps of about 2.5 s each here, and its conversion replays them
+all again, so these tests run on the second pytest worker, beside the rest of the suite
+(``ALONGSIDE_FILES`` in conftest.py).
 """
 
 from __future__ import annotations

@@ -9,10 +9,13 @@ it keeps the bends it is given. Lifted, its long end (30-100 %) hangs straight d
    along the rod (then it stays on the held point's side of it);
 2. carries the held point over the rod to ``far_offset`` past it: the hanging long end catches on the
    rod and is dragged over it, while the short end passes above;
-3. lowers the held point on the far side and opens the gripper, then holds still while the rope settles
-   on the rod, long end on the near side, short end on the far side. The open hand stays: the rope
-   sticks to the fingers a little, and pulling them away makes the far side fall and swing under the
-   rod, across the sign that success reads.
+3. lowers the held point on the far side and opens the gripper, and the rope settles on the rod, long
+   end on the near side, short end on the far side;
+4. once the rope has let go of the fingers, moves the open hand ``finger_clearance`` straight away from
+   the rod. The finger on the rod's side opens into the rope that rises from the held point over the
+   rod, and it stops short of the 7 cm between the fingers that success needs (6.8-7.0 cm measured);
+   moved away, the fingers open fully (8 cm). Lifting the hand instead (tried) drags the sticky rope
+   and makes the far side fall and swing under the rod, across the sign that success reads.
 The rod's pose and the rope's particles are privileged state; the demos record only actions and states.
 """
 
@@ -42,6 +45,9 @@ class HangExpert:
     release_height: float = -0.075
     move_step: float = 0.008
     lower_step: float = 0.006
+    release_wait: int = 10  # steps the opened hand stays put while the rope settles off the fingers
+    finger_clearance: float = 0.02
+    clear_step: float = 0.002
 
     def actions(self, env) -> Iterator[np.ndarray]:
         base = env.unwrapped
@@ -62,7 +68,11 @@ class HangExpert:
                            ((carried, laid), self.lower_step)):
             for target in ik.follow(interpolate(*path, step)):
                 yield np.r_[target, GRIPPER_CLOSED]
-        yield np.r_[ik.command, GRIPPER_OPEN]
+        for _ in range(self.release_wait):
+            yield np.r_[ik.command, GRIPPER_OPEN]
+        cleared = sapien.Pose(laid.p + self.finger_clearance * normal, q)
+        for target in ik.follow(interpolate(laid, cleared, self.clear_step)):
+            yield np.r_[target, GRIPPER_OPEN]
 
     @staticmethod
     def _long_end_direction(base) -> np.ndarray:

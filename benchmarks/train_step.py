@@ -53,6 +53,7 @@ STATE_DIM, ACTION_DIM = 25, 8
 LAYER_NORM_FLOPS, SOFTMAX_FLOPS, ADAM_FLOPS = 8, 5, 12
 GP2E_TARGET_OF_PEAK, STEP_RATIO_TARGET, BF16_SPEEDUP_TARGET = 0.3, 3.0, 2.5
 PRECISIONS = ("fp32", "bf16")
+SLOW_BF16_MATMUL_SIZE = 512
 
 
 def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim: int) -> dict[str, float]:
@@ -106,6 +107,12 @@ def matmul_peak(size: int, repeats: int, device: torch.device, dtype: torch.dtyp
     return 2.0 * size**3 / best
 
 
+def matmul_sizes(size: int, device: torch.device) -> dict[str, int]:
+    """Matmul sizes for the peaks: without bf16 matrix units (an AVX2-only CPU) a bf16 matmul runs at
+    well under 1 GFLOP/s, so a 4096^3 one would take minutes; a small one shows the same peak."""
+    return {"fp32": size, "bf16": size if bf16_is_fast(device) else min(size, SLOW_BF16_MATMUL_SIZE)}
+
+
 def synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -138,7 +145,7 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     )
     trainer = Trainer(config, policy_config, source, device)
     batch = trainer.to_device(source.train_batch(batch_size, 0))
-    peaks = {name: matmul_peak(spec["matmul_size"], 2, device, dtype)
+    peaks = {name: matmul_peak(spec["matmul_sizes"][name], 2, device, dtype)
              for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -227,7 +234,7 @@ def main() -> None:
         "points": args.points,
         "warmup": 1,
         "repeats": 2 if args.quick else args.repeats,
-        "matmul_size": 1024 if args.quick else 4096,
+        "matmul_sizes": matmul_sizes(1024 if args.quick else 4096, device),
         "compile": args.compile,
         "keep_host_memory": not args.no_keep_host_memory,
         "threads": args.threads,
@@ -247,8 +254,10 @@ def main() -> None:
     threads = args.threads or torch.get_num_threads()
     print(f"device {args.device}, {threads} threads, torch {torch.__version__}, N = {args.points}")
     print(f"load average before the run (other processes compete for the cores): {load}")
-    print(f"matmul peaks ({base['matmul_size']}^3, best over all runs): fp32 {peaks['fp32'] / 1e9:.1f}, "
-          f"bf16 {peaks['bf16'] / 1e9:.1f} GFLOP/s (bf16 / fp32 = {peaks['bf16'] / peaks['fp32']:.1f}x)")
+    sizes = base["matmul_sizes"]
+    print(f"matmul peaks (best over all runs): fp32 {peaks['fp32'] / 1e9:.1f} at {sizes['fp32']}^3, "
+          f"bf16 {peaks['bf16'] / 1e9:.1f} GFLOP/s at {sizes['bf16']}^3 "
+          f"(bf16 / fp32 = {peaks['bf16'] / peaks['fp32']:.2f}x)")
     print(
         f"{'backbone':<9} {'prec':>4} {'batch':>5} {'step ms':>9} {'samples/s':>10} {'GFLOP/step':>11} "
         f"{'GFLOP/s':>8} {'of fp32':>8} {'of bf16':>8} {'median ms':>9} {'cpu s':>6} {'peak mem':>9} "

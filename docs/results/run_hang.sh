@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The Hang-v0 measurement of docs/results.md: 10 scripted demos (the expert's unseen-seed check, seeds
-# 2000-2009), their conversion, GP2E (Method III) for 3,000 steps, 4 evaluation episodes.
+# 3000-3009), their conversion, GP2E (Method III) for 3,000 steps, 4 evaluation episodes.
 # Usage: bash docs/results/run_hang.sh   (reruns skip what is finished; the conversion resumes itself)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 PY=.venv/bin/python
 
 [ -f data/hang/demos/trajectory.h5 ] || $PY -m actors.generate --task Hang-v0 --episodes 10 --workers 2 \
-  --out data/hang/demos --seed 2000 --sim-device cpu
+  --out data/hang/demos --seed 3000 --sim-device cpu
 $PY -m actors.convert --demos data/hang/demos/trajectory.h5 \
   --out data/hang/shards --workers 2 --task Hang-v0 --n-points 1200 --frame ee --sim-device cpu
 

@@ -50,6 +50,9 @@ class DataSection:
     shards: str = "data/PickCube-v0/shards"
     demos: str = "data/PickCube-v0/demos/trajectory.h5"
     generate_episodes: int = 100
+    # Generated demos use seeds generate_seed .. generate_seed + generate_episodes - 1: a task's expert
+    # may fail on some seeds, and a run may want demos from seeds other runs did not train on.
+    generate_seed: int = 0
     workers: int = 2
     val_fraction: float = 0.1
     # The held-out episodes depend on this alone, never on run.seed: runs over training seeds share a split.
@@ -67,8 +70,8 @@ class DataSection:
             raise ValueError(f"stored_points_factor must be at least 1, got {self.stored_points_factor}")
         if not 0 <= self.xyz_jitter < 0.1:
             raise ValueError(f"xyz_jitter must be in [0, 0.1) m, got {self.xyz_jitter}")
-        if self.generate_episodes < 0 or self.workers < 1:
-            raise ValueError("generate_episodes must be >= 0 and workers >= 1")
+        if self.generate_episodes < 0 or self.workers < 1 or self.generate_seed < 0:
+            raise ValueError("generate_episodes and generate_seed must be >= 0 and workers >= 1")
         if self.split_seed < 0:
             raise ValueError(f"split_seed must be >= 0, got {self.split_seed}")
         if self.max_resident_transitions < 1:

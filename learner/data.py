@@ -28,12 +28,16 @@ class ShardRecipe:
     demos: Path
     generate_episodes: int
     stored_points: int
+    generate_seed: int = 0
 
 
 def missing_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: int,
-                   stored_points_factor: int = 1) -> ShardRecipe | None:
+                   stored_points_factor: int = 1, generate_seed: int = 0,
+                   evaluation_seeds: range = range(0)) -> ShardRecipe | None:
     """None where ``shards`` holds a dataset; else how to make it, after checking that it can be made
-    (nothing is started or written here, so a refusal comes before Ray and the run directory)."""
+    (nothing is started or written here, so a refusal comes before Ray and the run directory). Demos to
+    generate must not share a seed with ``evaluation_seeds``: the policy would be scored on its own
+    training episodes."""
     shard_dir = Path(shards)
     if (shard_dir / MANIFEST_NAME).is_file():
         return None
@@ -45,8 +49,15 @@ def missing_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: i
         if generate_episodes <= 0:
             raise ConfigError(f"data.shards: {shard_dir} has no {MANIFEST_NAME} and data.demos {demo_path} "
                               "does not exist; convert demos first or set data.generate_episodes > 0")
-    return ShardRecipe(env, shard_dir, demo_path, generate_episodes if not demo_path.is_file() else 0,
-                       env.n_points * stored_points_factor)
+    to_generate = generate_episodes if not demo_path.is_file() else 0
+    demo_seeds = range(generate_seed, generate_seed + to_generate)
+    if demo_seeds and evaluation_seeds and max(demo_seeds.start, evaluation_seeds.start) < min(
+            demo_seeds.stop, evaluation_seeds.stop):
+        raise ConfigError(f"data.generate_seed: demo seeds {demo_seeds.start}-{demo_seeds.stop - 1} overlap "
+                          f"the evaluation seeds {evaluation_seeds.start}-{evaluation_seeds.stop - 1} "
+                          "(eval.seed_base); move one of them")
+    return ShardRecipe(env, shard_dir, demo_path, to_generate, env.n_points * stored_points_factor,
+                       generate_seed)
 
 
 def make_shards(recipe: ShardRecipe, workers: int, ray_address: str | None) -> None:
@@ -56,10 +67,11 @@ def make_shards(recipe: ShardRecipe, workers: int, ray_address: str | None) -> N
 
     env = recipe.env
     if recipe.generate_episodes:
-        print(f"[learner] generating {recipe.generate_episodes} scripted {env.task} demos into "
-              f"{recipe.demos.parent}", flush=True)
-        report = generate(env.task, recipe.generate_episodes, recipe.demos.parent, workers=workers,
-                          sim_device=env.sim_device, address=ray_address)
+        first, last = recipe.generate_seed, recipe.generate_seed + recipe.generate_episodes - 1
+        print(f"[learner] generating {recipe.generate_episodes} scripted {env.task} demos (seeds "
+              f"{first}-{last}) into {recipe.demos.parent}", flush=True)
+        report = generate(env.task, recipe.generate_episodes, recipe.demos.parent, seed=first,
+                          workers=workers, sim_device=env.sim_device, address=ray_address)
         if report["gave_up"]:
             raise RuntimeError(f"generating demos into {recipe.demos.parent}: the workers of seeds "
                                f"{report['gave_up']} kept dying; rerun to resume")

@@ -64,6 +64,18 @@ def test_bad_config_is_one_line_exit_2_and_leaves_no_run_dir(tmp_path, override,
     assert not (tmp_path / "runs").exists()
 
 
+def test_demo_seeds_overlapping_the_evaluation_seeds_are_refused_before_anything_starts(tmp_path):
+    result = learner("--set", f"run.out_dir={tmp_path / 'runs'}",
+                     "--set", f"data.shards={tmp_path / 'shards'}",
+                     "--set", f"data.demos={tmp_path / 'demos' / 'trajectory.h5'}",
+                     "--set", "data.generate_seed=99995", timeout=120)
+    assert result.returncode == 2
+    message = result.stderr.strip()
+    assert message == ("error: data.generate_seed: demo seeds 99995-100094 overlap the evaluation seeds "
+                       "100000-100009 (eval.seed_base); move one of them")
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "demos").exists()
+
+
 def test_help_explains_every_config_key():
     result = learner("--help", timeout=120)
     assert result.returncode == 0
@@ -77,7 +89,7 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     """Scripted demos -> conversion -> training -> evaluations -> stage two -> best checkpoint."""
     run_dir = tmp_path / "run"
     data = [f"data.shards={tmp_path / 'shards'}", f"data.demos={tmp_path / 'demos' / 'trajectory.h5'}",
-            "data.generate_episodes=3"]
+            "data.generate_episodes=3", "data.generate_seed=1000"]
     data_args = [arg for item in data for arg in ("--set", item)]
     result = learner("--run-dir", str(run_dir), *data_args, *SMALL_RUN,
                      "--set", "controller.force_switch_at_eval=2",
@@ -86,6 +98,8 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     manifest = json.loads((tmp_path / "shards" / "manifest.json").read_text())
     assert manifest["n_episodes"] == 3 and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
+    generation = json.loads((tmp_path / "demos" / "generation.json").read_text())
+    assert [episode["seed"] for episode in generation["episodes"]] == [1000, 1001, 1002]
     summary = json.loads((RunFiles(run_dir).summary).read_text())
     assert summary["final_stage"] == 2 and summary["stage_switch"]["at_version"] == 2
     assert summary["stopped_by_controller"]

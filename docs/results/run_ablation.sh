@@ -6,7 +6,7 @@
 # Reruns skip finished rows.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-PY=.venv/bin/python
+source docs/results/lib.sh
 STEPS=${STEPS:-3000}
 EPISODES=${EPISODES:-50}
 

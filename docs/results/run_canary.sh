@@ -4,7 +4,7 @@
 # Reruns skip what is finished and resume an interrupted training run.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-PY=.venv/bin/python
+source docs/results/lib.sh
 SEEDS=("${@:-0}")
 
 [ -f data/canary/demos/trajectory.h5 ] || $PY -m actors.generate --task PickCube-v0 --episodes 120 \
@@ -15,17 +15,12 @@ SEEDS=("${@:-0}")
 for seed in "${SEEDS[@]}"; do
   for method in I III IV; do
     run=runs/results/canary-method_${method}-seed${seed}
-    if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
-      $PY -m learner.main --resume "$run"
-    elif [ ! -f "$run/summary.json" ]; then
-      # Same 2,000 steps for every method: IV spends them as 1,400 in stage one and 600 in stage two.
-      budget=()
-      [ "$method" = IV ] || budget=(--set controller.stage_one_max_steps=2000)
-      $PY -m learner.main --run-dir "$run" \
-        --config configs/results/canary.toml --config "configs/methods/method_${method}.toml" \
-        --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false \
-        "${budget[@]}"
-    fi
+    # Same 2,000 steps for every method: IV spends them as 1,400 in stage one and 600 in stage two.
+    budget=()
+    [ "$method" = IV ] || budget=(--set controller.stage_one_max_steps=2000)
+    train_run "$run" --config configs/results/canary.toml --config "configs/methods/method_${method}.toml" \
+      --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false \
+      "${budget[@]}"
     [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes 50 \
       --seeds 1 --workers 2 --max-episode-steps 200 --label "Method ${method}" \
       --json "$run/eval_best.json" | tee "$run/eval_best.txt"

@@ -5,7 +5,7 @@
 # Reruns skip what is finished and resume an interrupted training run.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-PY=.venv/bin/python
+source docs/results/lib.sh
 METHODS=(${1:-I IV})
 shift || true
 SEEDS=("${@:-0}")
@@ -19,16 +19,11 @@ SEEDS=("${@:-0}")
 for seed in "${SEEDS[@]}"; do
   for method in "${METHODS[@]}"; do
     run=runs/results/canary_learn-method_${method}-seed${seed}
-    if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
-      $PY -m learner.main --resume "$run"
-    elif [ ! -f "$run/summary.json" ]; then
-      budget=()
-      case "$method" in I|III) budget=(--set controller.stage_one_max_steps=8000) ;; esac
-      $PY -m learner.main --run-dir "$run" \
-        --config configs/results/canary_learn.toml --config "configs/methods/method_${method}.toml" \
-        --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false \
-        --set run.torch_threads="${TORCH_THREADS:-0}" "${budget[@]}"
-    fi
+    budget=()
+    case "$method" in I|III) budget=(--set controller.stage_one_max_steps=8000) ;; esac
+    train_run "$run" --config configs/results/canary_learn.toml --config "configs/methods/method_${method}.toml" \
+      --config configs/results/canary_cpu_trainer.toml --set "run.seed=${seed}" --set metrics.enabled=false \
+      --set run.torch_threads="${TORCH_THREADS:-0}" "${budget[@]}"
     [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes 100 \
       --seeds 1 --workers 2 --max-episode-steps 200 --label "Method ${method}" \
       --json "$run/eval_best.json" | tee "$run/eval_best.txt"

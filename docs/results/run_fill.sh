@@ -4,7 +4,7 @@
 # Then the run is trained on from 1,500 to 3,000 steps in a copy (see the end).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-PY=.venv/bin/python
+source docs/results/lib.sh
 
 [ -f data/fill/demos/trajectory.h5 ] || $PY -m actors.generate --task Fill-v0 --episodes 10 --workers 2 \
   --out data/fill/demos --seed 100 --sim-device cpu
@@ -12,12 +12,8 @@ PY=.venv/bin/python
   --out data/fill/shards --workers 2 --task Fill-v0 --n-points 1200 --frame ee --sim-device cpu
 
 run=runs/results/fill-method_III-seed0
-if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
-  $PY -m learner.main --resume "$run"
-elif [ ! -f "$run/summary.json" ]; then
-  $PY -m learner.main --run-dir "$run" --config configs/methods/method_III.toml \
-    --config configs/results/fill.toml --set metrics.enabled=false
-fi
+train_run "$run" --config configs/methods/method_III.toml --config configs/results/fill.toml \
+  --set metrics.enabled=false
 
 # The same run trained on to 3,000 steps: a copy, resumed with raised budgets, evaluated at its end.
 long=runs/results/fill-3000-method_III-seed0

@@ -4,7 +4,7 @@
 # Usage: bash docs/results/run_hang.sh   (reruns skip what is finished; the conversion resumes itself)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-PY=.venv/bin/python
+source docs/results/lib.sh
 
 [ -f data/hang/demos/trajectory.h5 ] || $PY -m actors.generate --task Hang-v0 --episodes 10 --workers 2 \
   --out data/hang/demos --seed 3000 --sim-device cpu
@@ -12,9 +12,5 @@ $PY -m actors.convert --demos data/hang/demos/trajectory.h5 \
   --out data/hang/shards --workers 2 --task Hang-v0 --n-points 1200 --frame ee --sim-device cpu
 
 run=runs/results/hang-method_III-seed0
-if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
-  $PY -m learner.main --resume "$run"
-elif [ ! -f "$run/summary.json" ]; then
-  $PY -m learner.main --run-dir "$run" --config configs/methods/method_III.toml \
-    --config configs/results/hang.toml --set metrics.enabled=false
-fi
+train_run "$run" --config configs/methods/method_III.toml --config configs/results/hang.toml \
+  --set metrics.enabled=false

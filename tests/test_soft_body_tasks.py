@@ -34,7 +34,7 @@ SMALL_SOFT_BODY_RUN = [
 
 
 # A seed each expert succeeds on (an unseen seed of the measurement in docs/experts.md).
-DEMO_SEEDS = {"Hang-v0": 2000}
+DEMO_SEEDS = {"Hang-v0": 3000}
 
 
 @pytest.mark.slow

@@ -51,8 +51,7 @@ def missing_shards(env: EnvConfig, shards: str, demos: str, generate_episodes: i
                               "does not exist; convert demos first or set data.generate_episodes > 0")
     to_generate = generate_episodes if not demo_path.is_file() else 0
     demo_seeds = range(generate_seed, generate_seed + to_generate)
-    if demo_seeds and evaluation_seeds and max(demo_seeds.start, evaluation_seeds.start) < min(
-            demo_seeds.stop, evaluation_seeds.stop):
+    if max(demo_seeds.start, evaluation_seeds.start) < min(demo_seeds.stop, evaluation_seeds.stop):
         raise ConfigError(f"data.generate_seed: demo seeds {demo_seeds.start}-{demo_seeds.stop - 1} overlap "
                           f"the evaluation seeds {evaluation_seeds.start}-{evaluation_seeds.stop - 1} "
                           "(eval.seed_base); move one of them")

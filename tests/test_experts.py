@@ -8,11 +8,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
+import sapien.core as sapien
 
 from actors import generate
+from actors.experts.base import run_episode
+from actors.experts.motion import ExpertGaveUp
 from common.cli import run_cli
 
 
@@ -107,8 +111,8 @@ def test_failed_episodes_are_dropped_and_counted(ray_cluster, tmp_path: Path, ca
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--task", "Excavate-v0", "--out", "OUT"],
-         "no scripted expert; experts exist for PickCube-v0, Fill-v0, Hang-v0"),
+        (["--task", "Pour-v0", "--out", "OUT"],
+         "no scripted expert; experts exist for PickCube-v0, Fill-v0, Hang-v0, Excavate-v0"),
         (["--task", "PickCube-v0", "--episodes", "0", "--out", "OUT"], "--episodes must be at least 1"),
         (["--task", "PickCube-v0", "--workers", "0", "--out", "OUT"], "--workers must be at least 1"),
         (["--task", "PickCube-v0", "--max-steps", "0", "--out", "OUT"], "--max-steps must be at least 1"),
@@ -177,3 +181,58 @@ def test_hang_turn_angle_maps_one_horizontal_direction_onto_another(angle) -> No
     a = np.array([np.cos(0.3), np.sin(0.3)])
     b = (axangle2mat([0.0, 0.0, 1.0], angle) @ np.r_[a, 0.0])[:2]
     assert _signed_angle(a, b) == pytest.approx(angle)
+
+
+class _StillEnv(gym.Env):
+    """Never succeeds: enough for the episode loop's bookkeeping."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(1), {}
+
+    def step(self, action):
+        return np.zeros(1), 0.0, False, False, {"success": False}
+
+
+class _GivesUpAfterTwoActions:
+    task = "Still-v0"
+
+    def actions(self, env):
+        yield np.zeros(1)
+        yield np.zeros(1)
+        raise ExpertGaveUp("lifted 80 particles, fewer than the 150 that success needs")
+
+
+def test_an_expert_that_gives_up_ends_the_episode_as_a_failure_with_its_reason() -> None:
+    env = gym.wrappers.TimeLimit(_StillEnv(), max_episode_steps=50)
+    outcome = run_episode(env, _GivesUpAfterTwoActions(), seed=3)
+    assert (outcome.seed, outcome.success, outcome.n_steps) == (3, False, 2)
+    assert outcome.reason == "gave up: lifted 80 particles, fewer than the 150 that success needs"
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, -0.4, 3.0])
+def test_excavate_squares_the_bucket_mouth_onto_minus_x_and_keeps_its_pitch(yaw) -> None:
+    """The drag runs along -x and the curl turns about world y: both assume the mouth heads along -x."""
+    from transforms3d.quaternions import axangle2quat, qmult
+
+    from actors.experts.excavate import _mouth_towards_the_robot
+
+    start = np.array([0.0938, 0.7536, -0.6447, -0.0881])  # the bucket's orientation at reset, seed 0
+    q = qmult(axangle2quat([0.0, 0.0, 1.0], yaw), start)
+    mouth = sapien.Pose([0, 0, 0], _mouth_towards_the_robot(q)).to_transformation_matrix()[:3, 1]
+    before = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, 1]
+    assert mouth[1] == pytest.approx(0.0, abs=1e-6) and mouth[0] < 0
+    assert mouth[2] == pytest.approx(before[2], abs=1e-6)
+
+
+def test_excavate_lip_poses_put_the_lip_where_asked_and_turns_keep_the_pivot() -> None:
+    from actors.experts.excavate import _lip, _pose_with_lip_at, _turned
+
+    q = np.array([0.0938, 0.7536, -0.6447, -0.0881])
+    pose = _pose_with_lip_at(np.array([0.02, -0.01, 0.03]), q)
+    np.testing.assert_allclose(_lip(pose), [0.02, -0.01, 0.03], atol=1e-6)
+    turned = _turned(pose, _lip(pose), 1.1)
+    np.testing.assert_allclose(_lip(turned), [0.02, -0.01, 0.03], atol=1e-6)
+    assert np.linalg.norm(turned.p - pose.p) > 0.05

@@ -10,6 +10,7 @@ _EXPERTS = {
     "PickCube-v0": "actors.experts.pick_cube:PickCubeExpert",
     "Fill-v0": "actors.experts.fill:FillExpert",
     "Hang-v0": "actors.experts.hang:HangExpert",
+    "Excavate-v0": "actors.experts.excavate:ExcavateExpert",
 }
 EXPERT_TASKS = tuple(_EXPERTS)
 

@@ -20,7 +20,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from actors.experts.motion import IKError
+from actors.experts.motion import ExpertGaveUp
 
 SOURCE_CONTROL_MODE = "pd_joint_pos"  # the control mode of the official ManiSkill2 demos
 # Steps success must hold before a demo ends: the policy learns from them to stay at the goal, still.
@@ -80,7 +80,7 @@ def run_episode(
     for step in range(1, limit + 1):
         try:
             action = next(plan, action)
-        except IKError as exc:
+        except ExpertGaveUp as exc:
             return EpisodeOutcome(seed, False, step - 1, time.perf_counter() - started, f"gave up: {exc}")
         if action is None:
             return EpisodeOutcome(seed, False, step - 1, time.perf_counter() - started, "the plan was empty")

@@ -21,7 +21,11 @@ MAX_JOINT_STEP = 0.025
 GRIPPER_OPEN, GRIPPER_CLOSED = 1.0, -1.0  # normalised pd_joint_pos gripper targets
 
 
-class IKError(RuntimeError):
+class ExpertGaveUp(RuntimeError):
+    """The expert cannot finish this episode; the message says why (the episode ends as a failure)."""
+
+
+class IKError(ExpertGaveUp):
     """No joint configuration reaches the asked end-effector pose (the expert gives the episode up)."""
 
 

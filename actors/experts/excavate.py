@@ -1,0 +1,151 @@
+"""Scripted expert for Excavate-v0: dig at the floor, curl, lift, tip any surplus back, hold still.
+
+Success needs between ``target_num - 100`` and ``target_num + 150`` particles above 0.2 m (the episode's
+target, 250-1,150), fewer than 20 particles outside the 24 cm box and 99 % of the particle velocities
+below 5 cm/s, within 250 steps. The bucket is a V-shaped trough, open at both ends, whose mouth faces
+the robot (-x) at reset; its lip is the mouth's far edge. About 800 particles fill the V level. So
+the expert
+1. turns the mouth square onto -x, tilts it ``dig_tilt`` down, lowers the lip to just above the floor
+   at the box's far side and drags it ``drag`` towards the robot: the clay pours into the V;
+2. curls the bucket about its flange until the mouth faces almost straight up (the lip sweeps on
+   through the clay), comes up out of the clay slowly and carries the lip over the box centre;
+3. reads the particle count above 0.2 m (privileged state): gives the episode up when it is too few
+   for success, and while it is above ``target + aim`` tips the mouth back towards -x a little at a
+   time, so that the surplus falls back into the box;
+4. turns level again; the episode loop holds the last target until the clay is still.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import sapien.core as sapien
+from transforms3d.quaternions import axangle2quat, qmult
+
+from actors.experts.motion import ArmIK, ExpertGaveUp, interpolate, rotation_angle
+
+LIP_IN_BUCKET_FRAME = np.array([0.0, 0.02, 0.08])  # the far edge of the bucket's opening
+TURN_AXIS = np.array([0.0, 1.0, 0.0])  # +angle turns the mouth from -x towards +z
+VERTICAL = np.array([0.0, 0.0, 1.0])
+BOX_INNER_HALF_WIDTH = 0.08  # the walls' inner faces
+LIFT_HEIGHT = 0.2  # Excavate-v0's target_height
+
+
+@dataclass
+class ExcavateExpert:
+    """Scoops Excavate-v0's target amount of clay; distances in m, angles in rad."""
+
+    task: str = "Excavate-v0"
+    dig_tilt: float = 0.3  # turn of the opening downwards before digging
+    drag: float = 0.05
+    dig_height: float = 0.008  # the lip's height while dragging: just above the box's floor
+    wall_margin: float = 0.01
+    curl: float = 1.3  # turn about the flange after the drag, opening up
+    clear_height: float = 0.04  # straight up out of the clay before carrying sideways
+    clear_step: float = 0.004
+    lip_lift_height: float = 0.26
+    move_step: float = 0.01
+    dig_step: float = 0.006
+    turn_step: float = 0.05
+    pour_step: float = 0.02
+    max_pour: float = 1.2
+    aim: float = 25.0  # particles above the target the pour-back stops at (the window is -100..+150)
+
+    def actions(self, env) -> Iterator[np.ndarray]:
+        ik = ArmIK(env, "bucket")
+        pose = yield from self.scoop(env, ik, ik.link_pose())
+        pose = yield from self.lift(ik, pose)
+        yield from self.pour_back(env, ik, pose)
+
+    def scoop(self, env, ik: ArmIK, start: sapien.Pose) -> Iterator[np.ndarray]:
+        """Steps 1 and 2 up to the curl; returns the commanded pose at its end."""
+        q_dig = qmult(axangle2quat(TURN_AXIS, -self.dig_tilt), _mouth_towards_the_robot(start.q))
+        corners = _mesh_offsets_from_lip(env.unwrapped, q_dig)
+        start_x = BOX_INNER_HALF_WIDTH - self.wall_margin - corners[:, 0].max()
+        end_x = max(start_x - self.drag, -BOX_INNER_HALF_WIDTH + self.wall_margin - corners[:, 0].min())
+        surface = _surface_height(env.unwrapped.get_mpm_state()["x"], end_x, start_x)
+        above = _pose_with_lip_at(np.array([start_x, 0.0, surface + 0.01]), q_dig)
+        dug = _pose_with_lip_at(np.array([start_x, 0.0, self.dig_height]), q_dig)
+        dragged = _pose_with_lip_at(np.array([end_x, 0.0, self.dig_height]), q_dig)
+        yield from ik.follow(interpolate(start, above, self.move_step))
+        yield from ik.follow(interpolate(above, dug, self.dig_step))
+        yield from ik.follow(interpolate(dug, dragged, self.dig_step))
+        curled = _turned(dragged, dragged.p, self.curl)
+        yield from ik.follow(_turns_about(dragged, dragged.p, self.curl, self.turn_step))
+        return curled
+
+    def lift(self, ik: ArmIK, pose: sapien.Pose) -> Iterator[np.ndarray]:
+        """Come up out of the clay, then carry the lip over the box centre, orientation kept; slow at first:
+        a fast start tears the clay above the mouth off the bucket."""
+        clear = sapien.Pose(pose.p + np.array([0.0, 0.0, self.clear_height]), pose.q)
+        lip = _lip(clear)
+        over = sapien.Pose(clear.p + np.array([-lip[0], -lip[1], self.lip_lift_height - lip[2]]), clear.q)
+        yield from ik.follow(interpolate(pose, clear, self.clear_step, self.turn_step))
+        yield from ik.follow(interpolate(clear, over, self.move_step))
+        return over
+
+    def pour_back(self, env, ik: ArmIK, level: sapien.Pose) -> Iterator[np.ndarray]:
+        """Steps 3 and 4: give up, or tip the surplus out while the count is above the aim, turn back."""
+        base = env.unwrapped
+        if _lifted(base) <= base.target_num - 100:
+            raise ExpertGaveUp(f"lifted {_lifted(base)} particles, fewer than the {base.target_num - 100} "
+                               "that success needs")
+        limit = base.target_num + self.aim
+        pose = level
+        while _lifted(base) > limit and rotation_angle(level, pose) < self.max_pour:
+            pose = _turned(pose, _lip(pose), -self.pour_step)
+            yield from ik.follow(iter([pose]))
+        yield from ik.follow(interpolate(pose, level, 1.0, self.turn_step))
+
+
+def _mouth_towards_the_robot(q: np.ndarray) -> np.ndarray:
+    """``q`` turned about the vertical so that the mouth's heading is -x: the episode's random wrist
+    angle turns it up to about 25 degrees off, and the drag and the curl assume it is square."""
+    mouth = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, 1]
+    off_axis = (np.arctan2(mouth[1], mouth[0]) % (2 * np.pi)) - np.pi
+    return qmult(axangle2quat(VERTICAL, -off_axis), q)
+
+
+def _lifted(base) -> int:
+    """The particles above the success check's height, wherever they are."""
+    return int((base.get_mpm_state()["x"][:, 2] > LIFT_HEIGHT).sum())
+
+
+def _lip(pose: sapien.Pose) -> np.ndarray:
+    """The lip's world position for a bucket link pose."""
+    return (pose.to_transformation_matrix() @ np.r_[LIP_IN_BUCKET_FRAME, 1.0])[:3]
+
+
+def _pose_with_lip_at(lip: np.ndarray, q: np.ndarray) -> sapien.Pose:
+    """The bucket link pose at orientation ``q`` whose lip is at ``lip``: the plan is made by the lip."""
+    rotation = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
+    return sapien.Pose(lip - rotation @ LIP_IN_BUCKET_FRAME, q)
+
+
+def _turned(pose: sapien.Pose, pivot: np.ndarray, angle: float) -> sapien.Pose:
+    """``pose`` turned by ``angle`` about the world y axis through ``pivot``."""
+    turn = axangle2quat(TURN_AXIS, angle)
+    rotation = sapien.Pose([0, 0, 0], turn).to_transformation_matrix()[:3, :3]
+    return sapien.Pose(pivot + rotation @ (pose.p - pivot), qmult(turn, pose.q))
+
+
+def _turns_about(pose: sapien.Pose, pivot: np.ndarray, angle: float, step: float) -> Iterator[sapien.Pose]:
+    """Poses turning ``pose`` by ``angle`` about world y through ``pivot``, at most ``step`` apart."""
+    n_steps = max(1, int(np.ceil(abs(angle) / step)))
+    for i in range(1, n_steps + 1):
+        yield _turned(pose, pivot, angle * i / n_steps)
+
+
+def _mesh_offsets_from_lip(base, q: np.ndarray) -> np.ndarray:
+    """The bucket mesh's vertices relative to its lip, in world axes, at orientation ``q``."""
+    rotation = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
+    return (base.vertices_mat[:, :3] - LIP_IN_BUCKET_FRAME) @ rotation.T
+
+
+def _surface_height(particles: np.ndarray, x_low: float, x_high: float) -> float:
+    """The 95th percentile of the clay's height in the strip the lip is dragged through."""
+    x, y = particles[:, 0], particles[:, 1]
+    strip = particles[(x >= x_low) & (x <= x_high) & (np.abs(y) < 0.03)]
+    return float(np.percentile(strip[:, 2], 95))

@@ -46,6 +46,7 @@ class ExcavateExpert:
     clear_height: float = 0.04  # straight up out of the clay before carrying sideways
     clear_step: float = 0.004
     lip_lift_height: float = 0.26
+    lip_carry_x: float = -0.03  # the lip's x over the box: over the centre some wrists are out of reach
     move_step: float = 0.01
     dig_step: float = 0.006
     turn_step: float = 0.05
@@ -81,7 +82,8 @@ class ExcavateExpert:
         a fast start tears the clay above the mouth off the bucket."""
         clear = sapien.Pose(pose.p + np.array([0.0, 0.0, self.clear_height]), pose.q)
         lip = _lip(clear)
-        over = sapien.Pose(clear.p + np.array([-lip[0], -lip[1], self.lip_lift_height - lip[2]]), clear.q)
+        carry = np.array([self.lip_carry_x, 0.0, self.lip_lift_height]) - lip
+        over = sapien.Pose(clear.p + carry, clear.q)
         yield from ik.follow(interpolate(pose, clear, self.clear_step, self.turn_step))
         yield from ik.follow(interpolate(clear, over, self.move_step))
         return over

@@ -7,6 +7,9 @@ path through the service, the expert's success rate is measured in docs/experts.
 The Hang-v0 demo is about 200 simulator steps of about 2.5 s each here, and its conversion replays them
 all again, so these tests run on the second pytest worker, beside the rest of the suite
 (``ALONGSIDE_FILES`` in conftest.py).
+
+Excavate-v0's expert is not run through learner.main here: its demo and conversion would be about 30
+minutes of simulation, past CI's budget. Its plan is checked for reach without physics instead.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
 import pytest
 import torch
 from test_learner_main import learner
@@ -61,3 +65,51 @@ def test_a_soft_body_task_trains_from_its_own_expert_demo(task, tmp_path):
     summary = json.loads(RunFiles(run_dir).summary.read_text())
     best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
     assert best["metadata"]["env"]["task"] == task
+
+
+
+@pytest.mark.slow
+def test_the_excavate_plan_stays_within_reach_on_ten_seeds():
+    """The Excavate-v0 plan up to the pour-back, IK only (no physics step), on 10 resets: a pose out of
+    the arm's reach ends an episode after minutes of simulation (over the box centre it did for 5 of
+    seeds 4000-4009). The plan must also leave time to pour and settle, keep the joint steps that make
+    the demos convert unclipped, and lift the whole bucket above the success height."""
+    from actors.experts.excavate import (
+        BOX_INNER_HALF_WIDTH,
+        LIFT_HEIGHT,
+        ExcavateExpert,
+        _lip,
+        _mesh_offsets_from_lip,
+    )
+    from actors.experts.motion import MAX_JOINT_STEP, ArmIK
+    from common.envs import EnvConfig
+    from common.envs.factory import make_raw_env
+
+    env = make_raw_env(EnvConfig(task="Excavate-v0", control_mode="pd_joint_pos", sim_device="cpu"),
+                       obs_mode="none")
+    expert = ExcavateExpert()
+    try:
+        for seed in range(4000, 4010):
+            env.reset(seed=seed)
+            ik = ArmIK(env, "bucket")
+            start = ik.arm_qpos
+            scoop, curled = _plan_step(expert.scoop(env, ik, ik.link_pose()))
+            lift, top = _plan_step(expert.lift(ik, curled))
+            joints = np.array([start, *scoop, *lift])
+            assert len(joints) < 200, (seed, len(joints))  # of the 250-step episode
+            assert np.abs(np.diff(joints, axis=0)).max() <= MAX_JOINT_STEP + 1e-9, seed
+            assert abs(_lip(top)[0]) < BOX_INNER_HALF_WIDTH and abs(_lip(top)[1]) < BOX_INNER_HALF_WIDTH
+            bucket = _mesh_offsets_from_lip(env.unwrapped, top.q) + _lip(top)
+            assert bucket[:, 2].min() > LIFT_HEIGHT, (seed, bucket[:, 2].min())
+    finally:
+        env.close()
+
+
+def _plan_step(actions):
+    """The actions of one step of an expert's plan and the commanded pose it returns at its end."""
+    taken = []
+    while True:
+        try:
+            taken.append(np.asarray(next(actions)))
+        except StopIteration as stop:
+            return taken, stop.value

@@ -8,7 +8,7 @@ the expert
 1. turns the mouth square onto -x, tilts it ``dig_tilt`` down, lowers the lip to just above the floor
    at the box's far side and drags it ``drag`` towards the robot: the clay pours into the V;
 2. curls the bucket about its flange until the mouth faces almost straight up (the lip sweeps on
-   through the clay), comes up out of the clay slowly and carries the lip over the box centre;
+   through the clay), comes up out of the clay slowly and carries the lip 0.26 m over the box;
 3. reads the particle count above 0.2 m (privileged state): gives the episode up when it is too few
    for success, and while it is above ``target + aim`` tips the mouth back towards -x a little at a
    time, so that the surplus falls back into the box;
@@ -78,7 +78,7 @@ class ExcavateExpert:
         return curled
 
     def lift(self, ik: ArmIK, pose: sapien.Pose) -> Iterator[np.ndarray]:
-        """Come up out of the clay, then carry the lip over the box centre, orientation kept; slow at first:
+        """Come up out of the clay, then carry the lip up over the box, orientation kept; slow at first:
         a fast start tears the clay above the mouth off the bucket."""
         clear = sapien.Pose(pose.p + np.array([0.0, 0.0, self.clear_height]), pose.q)
         lip = _lip(clear)

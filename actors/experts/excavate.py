@@ -91,23 +91,28 @@ class ExcavateExpert:
     def pour_back(self, env, ik: ArmIK, level: sapien.Pose) -> Iterator[np.ndarray]:
         """Steps 3 and 4: give up, or tip the surplus out while the count is above the aim, turn back."""
         base = env.unwrapped
-        if _lifted(base) <= base.target_num - 100:
-            raise ExpertGaveUp(f"lifted {_lifted(base)} particles, fewer than the {base.target_num - 100} "
-                               "that success needs")
+        lifted, least = _lifted(base), base.target_num - 100
+        if lifted <= least:
+            raise ExpertGaveUp(f"lifted {lifted} particles, fewer than the {least} that success needs")
         limit = base.target_num + self.aim
         pose = level
         while _lifted(base) > limit and rotation_angle(level, pose) < self.max_pour:
             pose = _turned(pose, _lip(pose), -self.pour_step)
-            yield from ik.follow(iter([pose]))
+            yield from ik.ramp(ik.solve(pose))
         yield from ik.follow(interpolate(pose, level, 1.0, self.turn_step))
 
 
 def _mouth_towards_the_robot(q: np.ndarray) -> np.ndarray:
     """``q`` turned about the vertical so that the mouth's heading is -x: the episode's random wrist
     angle turns it up to about 25 degrees off, and the drag and the curl assume it is square."""
-    mouth = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, 1]
+    mouth = _rotation(q)[:, 1]
     off_axis = (np.arctan2(mouth[1], mouth[0]) % (2 * np.pi)) - np.pi
     return qmult(axangle2quat(VERTICAL, -off_axis), q)
+
+
+def _rotation(q: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation matrix of a (w, x, y, z) quaternion, as SAPIEN computes it."""
+    return sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
 
 
 def _lifted(base) -> int:
@@ -122,15 +127,13 @@ def _lip(pose: sapien.Pose) -> np.ndarray:
 
 def _pose_with_lip_at(lip: np.ndarray, q: np.ndarray) -> sapien.Pose:
     """The bucket link pose at orientation ``q`` whose lip is at ``lip``: the plan is made by the lip."""
-    rotation = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
-    return sapien.Pose(lip - rotation @ LIP_IN_BUCKET_FRAME, q)
+    return sapien.Pose(lip - _rotation(q) @ LIP_IN_BUCKET_FRAME, q)
 
 
 def _turned(pose: sapien.Pose, pivot: np.ndarray, angle: float) -> sapien.Pose:
     """``pose`` turned by ``angle`` about the world y axis through ``pivot``."""
     turn = axangle2quat(TURN_AXIS, angle)
-    rotation = sapien.Pose([0, 0, 0], turn).to_transformation_matrix()[:3, :3]
-    return sapien.Pose(pivot + rotation @ (pose.p - pivot), qmult(turn, pose.q))
+    return sapien.Pose(pivot + _rotation(turn) @ (pose.p - pivot), qmult(turn, pose.q))
 
 
 def _turns_about(pose: sapien.Pose, pivot: np.ndarray, angle: float, step: float) -> Iterator[sapien.Pose]:
@@ -142,8 +145,7 @@ def _turns_about(pose: sapien.Pose, pivot: np.ndarray, angle: float, step: float
 
 def _mesh_offsets_from_lip(base, q: np.ndarray) -> np.ndarray:
     """The bucket mesh's vertices relative to its lip, in world axes, at orientation ``q``."""
-    rotation = sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
-    return (base.vertices_mat[:, :3] - LIP_IN_BUCKET_FRAME) @ rotation.T
+    return (base.vertices_mat[:, :3] - LIP_IN_BUCKET_FRAME) @ _rotation(q).T
 
 
 def _surface_height(particles: np.ndarray, x_low: float, x_high: float) -> float:

@@ -212,6 +212,49 @@ def test_an_expert_that_gives_up_ends_the_episode_as_a_failure_with_its_reason()
     assert outcome.reason == "gave up: lifted 80 particles, fewer than the 150 that success needs"
 
 
+class _HoldsStillAndDescribesItsCheck:
+    task = "Still-v0"
+
+    def actions(self, env):
+        yield np.zeros(1)
+
+    def describe_check(self, env):
+        return "lifted 3 (success needs 5-9)"
+
+
+def test_a_time_limit_failure_names_the_parts_of_the_check_the_expert_describes() -> None:
+    env = gym.wrappers.TimeLimit(_StillEnv(), max_episode_steps=4)
+    outcome = run_episode(env, _HoldsStillAndDescribesItsCheck(), seed=0)
+    assert (outcome.success, outcome.n_steps) == (False, 4)
+    assert outcome.reason == "no success within 4 steps: lifted 3 (success needs 5-9)"
+
+
+class _ExcavateClay:
+    """The parts of Excavate-v0's env that its success check reads."""
+
+    target_num = 300
+
+    def __init__(self):
+        self.unwrapped = self
+        x = np.zeros((400, 3))
+        x[:250, 2] = 0.25  # 250 above 0.2 m
+        x[:30, 0] = 0.2  # 30 of them outside the box
+        v = np.zeros((400, 3))
+        v[:8, 1] = 0.3  # 8 of 1,200 components moving
+        self.state = {"x": x, "v": v}
+
+    def get_mpm_state(self):
+        return self.state
+
+
+def test_the_excavate_expert_describes_the_lifted_count_the_spill_and_the_stillness() -> None:
+    from actors.experts.excavate import ExcavateExpert
+
+    assert ExcavateExpert().describe_check(_ExcavateClay()) == (
+        "lifted 250 (success needs 201-449), 30 spilled (fewer than 20), 99.3 % of the velocities still "
+        "(more than 99 %)")
+
+
 @pytest.mark.parametrize("yaw", [0.0, 0.4, -0.4, 3.0])
 def test_excavate_squares_the_bucket_mouth_onto_minus_x_and_keeps_its_pitch(yaw) -> None:
     """The drag runs along -x and the curl turns about world y: both assume the mouth heads along -x."""

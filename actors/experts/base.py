@@ -28,7 +28,12 @@ SUCCESS_HOLD_STEPS = 10
 
 
 class Expert(Protocol):
-    """A scripted demonstrator for one task."""
+    """A scripted demonstrator for one task.
+
+    An expert may also define ``describe_check(env) -> str``: the parts of the task's success check as
+    they stand now (counts against their bounds), which a time-limit failure's reason then carries, so
+    the report says which part failed.
+    """
 
     task: str
 
@@ -92,9 +97,11 @@ def run_episode(
             return EpisodeOutcome(seed, True, step, time.perf_counter() - started)
         if truncated:
             break
-    return EpisodeOutcome(
-        seed, False, step, time.perf_counter() - started, f"no success within {step} steps"
-    )
+    reason = f"no success within {step} steps"
+    describe_check = getattr(expert, "describe_check", None)
+    if describe_check is not None:
+        reason = f"{reason}: {describe_check(env)}"
+    return EpisodeOutcome(seed, False, step, time.perf_counter() - started, reason)
 
 
 class _KeepOpen(gym.Wrapper):

@@ -31,6 +31,8 @@ TURN_AXIS = np.array([0.0, 1.0, 0.0])  # +angle turns the mouth from -x towards 
 VERTICAL = np.array([0.0, 0.0, 1.0])
 BOX_INNER_HALF_WIDTH = 0.08  # the walls' inner faces
 LIFT_HEIGHT = 0.2  # Excavate-v0's target_height
+BOX_HALF_WIDTH = 0.12  # the success check counts particles outside it as spilled
+STILL_SPEED = 0.05  # m/s per velocity component
 
 
 @dataclass
@@ -59,6 +61,16 @@ class ExcavateExpert:
         pose = yield from self.scoop(env, ik, ik.link_pose())
         pose = yield from self.lift(ik, pose)
         yield from self.pour_back(env, ik, pose)
+
+    def describe_check(self, env) -> str:
+        """Excavate-v0's success check, part by part, for the outcome of an episode that ran out of time."""
+        base = env.unwrapped
+        state = base.get_mpm_state()
+        inside = (np.abs(state["x"][:, 0]) < BOX_HALF_WIDTH) & (np.abs(state["x"][:, 1]) < BOX_HALF_WIDTH)
+        still = float((np.abs(state["v"]) < STILL_SPEED).mean())
+        return (f"lifted {_lifted(base)} (success needs {base.target_num - 99}-{base.target_num + 149}), "
+                f"{int((~inside).sum())} spilled (fewer than 20), {100 * still:.1f} % of the velocities "
+                f"still (more than 99 %)")
 
     def scoop(self, env, ik: ArmIK, start: sapien.Pose) -> Iterator[np.ndarray]:
         """Steps 1 and 2 up to the curl; returns the commanded pose at its end."""

@@ -279,3 +279,14 @@ def test_excavate_lip_poses_put_the_lip_where_asked_and_turns_keep_the_pivot() -
     turned = _turned(pose, _lip(pose), 1.1)
     np.testing.assert_allclose(_lip(turned), [0.02, -0.01, 0.03], atol=1e-6)
     assert np.linalg.norm(turned.p - pose.p) > 0.05
+
+
+def test_excavate_drags_the_lane_with_the_most_clay_ahead_of_the_bucket() -> None:
+    from actors.experts.excavate import _fullest_lane
+
+    rng = np.random.default_rng(0)
+    heap = rng.uniform([-0.02, -0.017, 0.0], [0.03, 0.057, 0.04], (800, 3))  # centred on y = +0.02
+    behind = rng.uniform([0.05, -0.06, 0.0], [0.08, -0.02, 0.06], (3000, 3))  # behind the start: ignored
+    particles = np.concatenate([heap, behind])
+    assert _fullest_lane(particles, -0.03, 0.04, 0.038, 0.03) == pytest.approx(0.02)
+    assert _fullest_lane(particles, -0.03, 0.04, 0.038, 0.0) == 0.0

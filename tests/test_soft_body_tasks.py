@@ -8,8 +8,8 @@ The Hang-v0 demo is about 200 simulator steps of about 2.5 s each here, and its 
 all again, so these tests run on the second pytest worker, beside the rest of the suite
 (``ALONGSIDE_FILES`` in conftest.py).
 
-Excavate-v0's expert is not run through learner.main here: its demo and conversion would be about 30
-minutes of simulation, past CI's budget. Its plan is checked for reach without physics instead.
+Excavate-v0's expert is not run through learner.main here: its demo and conversion would be about 20
+minutes of simulation, past CI's budget. Its plan is checked without physics instead.
 """
 
 from __future__ import annotations
@@ -68,8 +68,19 @@ def test_a_soft_body_task_trains_from_its_own_expert_demo(task, tmp_path):
 
 
 
+@pytest.fixture(scope="module")
+def excavate_env():
+    from common.envs import EnvConfig
+    from common.envs.factory import make_raw_env
+
+    env = make_raw_env(EnvConfig(task="Excavate-v0", control_mode="pd_joint_pos", sim_device="cpu"),
+                       obs_mode="none")
+    yield env
+    env.close()
+
+
 @pytest.mark.slow
-def test_the_excavate_plan_stays_within_reach_on_ten_seeds():
+def test_the_excavate_plan_stays_within_reach_on_ten_seeds(excavate_env):
     """The Excavate-v0 plan up to the pour-back, IK only (no physics step), on 10 resets: a pose out of
     the arm's reach ends an episode after minutes of simulation (over the box centre it did for 5 of
     seeds 4000-4009). The plan must also leave time to pour and settle, keep the joint steps that make
@@ -82,27 +93,47 @@ def test_the_excavate_plan_stays_within_reach_on_ten_seeds():
         _mesh_offsets_from_lip,
     )
     from actors.experts.motion import MAX_JOINT_STEP, ArmIK
-    from common.envs import EnvConfig
-    from common.envs.factory import make_raw_env
 
-    env = make_raw_env(EnvConfig(task="Excavate-v0", control_mode="pd_joint_pos", sim_device="cpu"),
-                       obs_mode="none")
-    expert = ExcavateExpert()
+    env, expert = excavate_env, ExcavateExpert()
+    for seed in range(4000, 4010):
+        env.reset(seed=seed)
+        ik = ArmIK(env, "bucket")
+        start = ik.arm_qpos
+        scoop, curled = _plan_step(expert.scoop(env, ik, ik.link_pose()))
+        lift, top = _plan_step(expert.lift(ik, curled))
+        joints = np.array([start, *scoop, *lift])
+        assert len(joints) < 200, (seed, len(joints))  # of the 250-step episode
+        assert np.abs(np.diff(joints, axis=0)).max() <= MAX_JOINT_STEP + 1e-9, seed
+        assert abs(_lip(top)[0]) < BOX_INNER_HALF_WIDTH and abs(_lip(top)[1]) < BOX_INNER_HALF_WIDTH
+        bucket = _mesh_offsets_from_lip(env.unwrapped, top.q) + _lip(top)
+        assert bucket[:, 2].min() > LIFT_HEIGHT, (seed, bucket[:, 2].min())
+
+
+@pytest.mark.slow
+def test_the_excavate_drag_stops_once_the_bucket_holds_the_target_and_its_surplus(excavate_env):
+    """Without physics the bucket stays empty and the drag runs its whole length; a bucket that reports
+    itself full after three drag poses ends the drag there and curls from the pose it reached."""
+    from actors.experts.excavate import ExcavateExpert
+    from actors.experts.motion import ArmIK
+
+    env, expert = excavate_env, ExcavateExpert()
+    env.reset(seed=4000)
+    ik = ArmIK(env, "bucket")
+    whole, _ = _plan_step(expert.scoop(env, ik, ik.link_pose()))
+
+    base = env.unwrapped
+    checks = iter(range(1_000_000))
+    full = np.arange(base.target_num + int(expert.fill_surplus))
+    base.particles_inside_bucket = lambda: full if next(checks) >= 3 else full[:0]
     try:
-        for seed in range(4000, 4010):
-            env.reset(seed=seed)
-            ik = ArmIK(env, "bucket")
-            start = ik.arm_qpos
-            scoop, curled = _plan_step(expert.scoop(env, ik, ik.link_pose()))
-            lift, top = _plan_step(expert.lift(ik, curled))
-            joints = np.array([start, *scoop, *lift])
-            assert len(joints) < 200, (seed, len(joints))  # of the 250-step episode
-            assert np.abs(np.diff(joints, axis=0)).max() <= MAX_JOINT_STEP + 1e-9, seed
-            assert abs(_lip(top)[0]) < BOX_INNER_HALF_WIDTH and abs(_lip(top)[1]) < BOX_INNER_HALF_WIDTH
-            bucket = _mesh_offsets_from_lip(env.unwrapped, top.q) + _lip(top)
-            assert bucket[:, 2].min() > LIFT_HEIGHT, (seed, bucket[:, 2].min())
+        env.reset(seed=4000)
+        ik = ArmIK(env, "bucket")
+        cut, curled = _plan_step(expert.scoop(env, ik, ik.link_pose()))
     finally:
-        env.close()
+        del base.particles_inside_bucket
+    assert next(checks) == 4  # three poses dragged, the fourth check found the bucket full
+    assert len(whole) - len(cut) >= 4  # the rest of the 5 cm drag (9 poses of 6 mm) was not taken
+    np.testing.assert_allclose(np.asarray(cut[-1]), ik.solve(curled), atol=1e-6)
 
 
 def _plan_step(actions):

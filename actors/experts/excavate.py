@@ -6,7 +6,11 @@ below 5 cm/s, within 250 steps. The bucket is a V-shaped trough, open at both en
 the robot (-x) at reset; its lip is the mouth's far edge. About 800 particles fill the V level. So
 the expert
 1. turns the mouth square onto -x, tilts it ``dig_tilt`` down, lowers the lip to just above the floor
-   at the box's far side and drags it ``drag`` towards the robot: the clay pours into the V;
+   at the box's far side, in the lane with the most clay ahead, and drags it towards the robot until the
+   bucket holds ``fill_surplus`` more particles than the target (some fall off as it comes up) or it has
+   gone ``drag``: the clay pours into the V. A bucket filled far past the target cannot be emptied in
+   time (the cohesive clay holds until the mouth tips steeply), and a full drag pushes the heap in
+   front of the bucket over the near wall, where it counts as spilled;
 2. curls the bucket about its flange until the mouth faces almost straight up (the lip sweeps on
    through the clay), comes up out of the clay slowly and carries the lip 0.26 m over the box;
 3. reads the particle count above 0.2 m (privileged state): gives the episode up when it is too few
@@ -41,7 +45,9 @@ class ExcavateExpert:
 
     task: str = "Excavate-v0"
     dig_tilt: float = 0.3  # turn of the opening downwards before digging
-    drag: float = 0.05
+    drag: float = 0.05  # at most; capped where the bucket would reach the near wall
+    fill_surplus: float = 75.0  # the drag stops once the bucket holds this many more than the target
+    max_lane_offset: float = 0.03  # the drag's lane: the y (within +-this) with the most clay ahead
     dig_height: float = 0.008  # the lip's height while dragging: just above the box's floor
     wall_margin: float = 0.01
     curl: float = 1.3  # turn about the flange after the drag, opening up
@@ -78,16 +84,23 @@ class ExcavateExpert:
         corners = _mesh_offsets_from_lip(env.unwrapped, q_dig)
         start_x = BOX_INNER_HALF_WIDTH - self.wall_margin - corners[:, 0].max()
         end_x = max(start_x - self.drag, -BOX_INNER_HALF_WIDTH + self.wall_margin - corners[:, 0].min())
-        surface = _surface_height(env.unwrapped.get_mpm_state()["x"], end_x, start_x)
-        above = _pose_with_lip_at(np.array([start_x, 0.0, surface + 0.01]), q_dig)
-        dug = _pose_with_lip_at(np.array([start_x, 0.0, self.dig_height]), q_dig)
-        dragged = _pose_with_lip_at(np.array([end_x, 0.0, self.dig_height]), q_dig)
+        particles = env.unwrapped.get_mpm_state()["x"]
+        half_width = (corners[:, 1].max() - corners[:, 1].min()) / 2
+        lane = _fullest_lane(particles, end_x, start_x, half_width, self.max_lane_offset)
+        surface = _surface_height(particles, end_x, start_x, lane)
+        above = _pose_with_lip_at(np.array([start_x, lane, surface + 0.01]), q_dig)
+        dug = _pose_with_lip_at(np.array([start_x, lane, self.dig_height]), q_dig)
+        dragged = _pose_with_lip_at(np.array([end_x, lane, self.dig_height]), q_dig)
         yield from ik.follow(interpolate(start, above, self.move_step))
         yield from ik.follow(interpolate(above, dug, self.dig_step))
-        yield from ik.follow(interpolate(dug, dragged, self.dig_step))
-        curled = _turned(dragged, dragged.p, self.curl)
-        yield from ik.follow(_turns_about(dragged, dragged.p, self.curl, self.turn_step))
-        return curled
+        base, reached = env.unwrapped, dug
+        for pose in interpolate(dug, dragged, self.dig_step):
+            if len(base.particles_inside_bucket()) >= base.target_num + self.fill_surplus:
+                break
+            yield from ik.ramp(ik.solve(pose))
+            reached = pose
+        yield from ik.follow(_turns_about(reached, reached.p, self.curl, self.turn_step))
+        return _turned(reached, reached.p, self.curl)
 
     def lift(self, ik: ArmIK, pose: sapien.Pose) -> Iterator[np.ndarray]:
         """Come up out of the clay, then carry the lip up over the box, orientation kept; slow at first:
@@ -160,8 +173,20 @@ def _mesh_offsets_from_lip(base, q: np.ndarray) -> np.ndarray:
     return (base.vertices_mat[:, :3] - LIP_IN_BUCKET_FRAME) @ _rotation(q).T
 
 
-def _surface_height(particles: np.ndarray, x_low: float, x_high: float) -> float:
+def _surface_height(particles: np.ndarray, x_low: float, x_high: float, lane: float) -> float:
     """The 95th percentile of the clay's height in the strip the lip is dragged through."""
     x, y = particles[:, 0], particles[:, 1]
-    strip = particles[(x >= x_low) & (x <= x_high) & (np.abs(y) < 0.03)]
+    strip = particles[(x >= x_low) & (x <= x_high) & (np.abs(y - lane) < 0.03)]
     return float(np.percentile(strip[:, 2], 95))
+
+
+def _fullest_lane(particles: np.ndarray, x_low: float, x_high: float, half_width: float,
+                  max_offset: float) -> float:
+    """The y, within +-``max_offset`` (in 1 cm steps), of the drag lane ``half_width`` either side that
+    holds the most clay between ``x_low`` and ``x_high``: the clay's height varies across the box, and
+    the bucket gathers what is in front of it."""
+    x, y = particles[:, 0], particles[:, 1]
+    ahead = (x >= x_low) & (x <= x_high)
+    lanes = np.linspace(-max_offset, max_offset, 2 * int(round(max_offset / 0.01)) + 1)
+    counts = [int((ahead & (np.abs(y - lane) < half_width)).sum()) for lane in lanes]
+    return float(lanes[int(np.argmax(counts))])

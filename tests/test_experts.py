@@ -271,12 +271,13 @@ def test_excavate_squares_the_bucket_mouth_onto_minus_x_and_keeps_its_pitch(yaw)
 
 
 def test_excavate_lip_poses_put_the_lip_where_asked_and_turns_keep_the_pivot() -> None:
-    from actors.experts.excavate import _lip, _pose_with_lip_at, _turned
+    from actors.experts.excavate import TURN_AXIS, _lip, _pose_with_lip_at
+    from actors.experts.motion import turned_about
 
     q = np.array([0.0938, 0.7536, -0.6447, -0.0881])
     pose = _pose_with_lip_at(np.array([0.02, -0.01, 0.03]), q)
     np.testing.assert_allclose(_lip(pose), [0.02, -0.01, 0.03], atol=1e-6)
-    turned = _turned(pose, _lip(pose), 1.1)
+    turned = turned_about(pose, _lip(pose), TURN_AXIS, 1.1)
     np.testing.assert_allclose(_lip(turned), [0.02, -0.01, 0.03], atol=1e-6)
     assert np.linalg.norm(turned.p - pose.p) > 0.05
 

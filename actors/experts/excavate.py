@@ -28,7 +28,15 @@ import numpy as np
 import sapien.core as sapien
 from transforms3d.quaternions import axangle2quat, qmult
 
-from actors.experts.motion import ArmIK, ExpertGaveUp, interpolate, rotation_angle
+from actors.experts.motion import (
+    ArmIK,
+    ExpertGaveUp,
+    interpolate,
+    rotation_angle,
+    rotation_matrix,
+    turned_about,
+    turns_about,
+)
 
 LIP_IN_BUCKET_FRAME = np.array([0.0, 0.02, 0.08])  # the far edge of the bucket's opening
 TURN_AXIS = np.array([0.0, 1.0, 0.0])  # +angle turns the mouth from -x towards +z
@@ -99,8 +107,8 @@ class ExcavateExpert:
                 break
             yield from ik.ramp(ik.solve(pose))
             reached = pose
-        yield from ik.follow(_turns_about(reached, reached.p, self.curl, self.turn_step))
-        return _turned(reached, reached.p, self.curl)
+        yield from ik.follow(turns_about(reached, reached.p, TURN_AXIS, self.curl, self.turn_step))
+        return turned_about(reached, reached.p, TURN_AXIS, self.curl)
 
     def lift(self, ik: ArmIK, pose: sapien.Pose) -> Iterator[np.ndarray]:
         """Come up out of the clay, then carry the lip up over the box, orientation kept; slow at first:
@@ -122,7 +130,7 @@ class ExcavateExpert:
         limit = base.target_num + self.aim
         pose = level
         while _lifted(base) > limit and rotation_angle(level, pose) < self.max_pour:
-            pose = _turned(pose, _lip(pose), -self.pour_step)
+            pose = turned_about(pose, _lip(pose), TURN_AXIS, -self.pour_step)
             yield from ik.ramp(ik.solve(pose))
         yield from ik.follow(interpolate(pose, level, 1.0, self.turn_step))
 
@@ -130,14 +138,9 @@ class ExcavateExpert:
 def _mouth_towards_the_robot(q: np.ndarray) -> np.ndarray:
     """``q`` turned about the vertical so that the mouth's heading is -x: the episode's random wrist
     angle turns it up to about 25 degrees off, and the drag and the curl assume it is square."""
-    mouth = _rotation(q)[:, 1]
+    mouth = rotation_matrix(q)[:, 1]
     off_axis = (np.arctan2(mouth[1], mouth[0]) % (2 * np.pi)) - np.pi
     return qmult(axangle2quat(VERTICAL, -off_axis), q)
-
-
-def _rotation(q: np.ndarray) -> np.ndarray:
-    """The 3x3 rotation matrix of a (w, x, y, z) quaternion, as SAPIEN computes it."""
-    return sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
 
 
 def _lifted(base) -> int:
@@ -152,25 +155,12 @@ def _lip(pose: sapien.Pose) -> np.ndarray:
 
 def _pose_with_lip_at(lip: np.ndarray, q: np.ndarray) -> sapien.Pose:
     """The bucket link pose at orientation ``q`` whose lip is at ``lip``: the plan is made by the lip."""
-    return sapien.Pose(lip - _rotation(q) @ LIP_IN_BUCKET_FRAME, q)
-
-
-def _turned(pose: sapien.Pose, pivot: np.ndarray, angle: float) -> sapien.Pose:
-    """``pose`` turned by ``angle`` about the world y axis through ``pivot``."""
-    turn = axangle2quat(TURN_AXIS, angle)
-    return sapien.Pose(pivot + _rotation(turn) @ (pose.p - pivot), qmult(turn, pose.q))
-
-
-def _turns_about(pose: sapien.Pose, pivot: np.ndarray, angle: float, step: float) -> Iterator[sapien.Pose]:
-    """Poses turning ``pose`` by ``angle`` about world y through ``pivot``, at most ``step`` apart."""
-    n_steps = max(1, int(np.ceil(abs(angle) / step)))
-    for i in range(1, n_steps + 1):
-        yield _turned(pose, pivot, angle * i / n_steps)
+    return sapien.Pose(lip - rotation_matrix(q) @ LIP_IN_BUCKET_FRAME, q)
 
 
 def _mesh_offsets_from_lip(base, q: np.ndarray) -> np.ndarray:
     """The bucket mesh's vertices relative to its lip, in world axes, at orientation ``q``."""
-    return (base.vertices_mat[:, :3] - LIP_IN_BUCKET_FRAME) @ _rotation(q).T
+    return (base.vertices_mat[:, :3] - LIP_IN_BUCKET_FRAME) @ rotation_matrix(q).T
 
 
 def _surface_height(particles: np.ndarray, x_low: float, x_high: float, lane: float) -> float:

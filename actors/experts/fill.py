@@ -17,9 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import sapien.core as sapien
-from transforms3d.quaternions import axangle2quat, qmult
 
-from actors.experts.motion import ArmIK, interpolate
+from actors.experts.motion import ArmIK, interpolate, turns_about
 
 LIP_IN_BUCKET_FRAME = np.array([0.0, 0.019, 0.076])  # far end of the bucket mesh's slanted opening
 TIP_AXIS = np.array([0.0, 1.0, 0.0])
@@ -43,9 +42,5 @@ class FillExpert:
         pivot = np.array([base.beaker_x, base.beaker_y, base._target_height + self.lip_height])
         above = sapien.Pose(start.p + pivot - lip, start.q)
         yield from ik.follow(interpolate(start, above, self.carry_step))
-        n_tip_steps = int(np.ceil(self.tip_angle / self.tip_step))
-        for i in range(1, n_tip_steps + 1):
-            turn = axangle2quat(TIP_AXIS, -self.tip_angle * i / n_tip_steps)
-            rotation = sapien.Pose([0, 0, 0], turn).to_transformation_matrix()[:3, :3]
-            pose = sapien.Pose(pivot + rotation @ (above.p - pivot), qmult(turn, above.q))
+        for pose in turns_about(above, pivot, TIP_AXIS, -self.tip_angle, self.tip_step):
             yield from ik.ramp(ik.solve(pose))

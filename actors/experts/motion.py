@@ -13,7 +13,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import sapien.core as sapien
-from transforms3d.quaternions import qinverse, qmult, quat2axangle
+from transforms3d.quaternions import axangle2quat, qinverse, qmult, quat2axangle
 
 # At 20 Hz the PD joints lag their target by about twice the per-step motion, so a delta action is about
 # 3x the step; 0.025 rad keeps converted pd_joint_delta_pos actions inside the 0.1 rad limit, unclipped.
@@ -93,6 +93,26 @@ class ArmIK:
         """Arm joint targets along a sequence of nearby world poses of the link."""
         for pose in poses:
             yield from self.ramp(self.solve(pose), max_step)
+
+
+def rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation matrix of a (w, x, y, z) quaternion, as SAPIEN computes it."""
+    return sapien.Pose([0, 0, 0], q).to_transformation_matrix()[:3, :3]
+
+
+def turned_about(pose: sapien.Pose, pivot: np.ndarray, axis: np.ndarray, angle: float) -> sapien.Pose:
+    """``pose`` turned by ``angle`` about the world ``axis`` through the point ``pivot``: the experts tip
+    buckets about their lip, which stays put."""
+    turn = axangle2quat(axis, angle)
+    return sapien.Pose(pivot + rotation_matrix(turn) @ (pose.p - pivot), qmult(turn, pose.q))
+
+
+def turns_about(pose: sapien.Pose, pivot: np.ndarray, axis: np.ndarray, angle: float,
+                step: float) -> Iterator[sapien.Pose]:
+    """Poses turning ``pose`` by ``angle`` about ``axis`` through ``pivot``, at most ``step`` apart."""
+    n_steps = max(1, int(np.ceil(abs(angle) / step)))
+    for i in range(1, n_steps + 1):
+        yield turned_about(pose, pivot, axis, angle * i / n_steps)
 
 
 def rotation_angle(a: sapien.Pose, b: sapien.Pose) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -47,7 +48,7 @@ def test_round_trip_soft_body_layout(soft_demos: Path) -> None:
         assert demos.max_episode_steps == 250
         summary = demos.validate()
         assert (summary.n_episodes, summary.n_transitions) == (4, 4 + 5 + 6 + 7)
-        assert (summary.action_dim, summary.state_dim) == (ACTION_DIM, STATE_DIM)
+        assert (summary.action_dim, summary.state_dims) == (ACTION_DIM, (STATE_DIM,))
         for episode in demos:
             expected = make_episode(episode.episode_id, n_steps=4 + episode.episode_id)
             np.testing.assert_array_equal(episode.actions, expected.actions)
@@ -61,11 +62,26 @@ def test_round_trip_soft_body_layout(soft_demos: Path) -> None:
             assert set(h5["traj_0"]) == {"actions", "success", "env_init_state"}
 
 
+def test_episodes_whose_simulator_states_differ_in_size_validate(tmp_path: Path) -> None:
+    """Excavate-v0's clay is a height map drawn per seed, so its particle count, and with it the size of
+    the stored simulator state, differs from episode to episode; the actions must still agree."""
+    episodes = [make_episode(i) for i in range(3)]
+    episodes[1] = replace(episodes[1], initial_state=np.zeros(STATE_DIM + 25, np.float32))
+    path = write_demos(tmp_path / "trajectory.h5", ENV_ID, episodes)
+    with open_demos(path) as demos:
+        assert demos.validate().state_dims == (STATE_DIM, STATE_DIM + 25)
+    episodes[2] = replace(episodes[2], actions=np.zeros((6, ACTION_DIM + 1), np.float32))
+    path = write_demos(tmp_path / "mixed.h5", ENV_ID, episodes)
+    with open_demos(path) as demos:
+        with pytest.raises(DemoError, match=r"episodes disagree on the action dimension \(\[7, 8\]\)"):
+            demos.validate()
+
+
 def test_rigid_layout_env_states(tmp_path: Path) -> None:
     episodes = [make_episode(i, with_env_states=True) for i in range(2)]
     path = write_demos(tmp_path / "trajectory.h5", "PickCube-v0", episodes, store_env_states=True)
     with open_demos(tmp_path) as demos:  # a folder holding one .h5 works too
-        assert demos.validate().state_dim == STATE_DIM
+        assert demos.validate().state_dims == (STATE_DIM,)
         episode = demos.episode(1, with_env_states=True)
         np.testing.assert_array_equal(episode.env_states, episodes[1].env_states)
         np.testing.assert_array_equal(demos[1].initial_state, episodes[1].env_states[0])

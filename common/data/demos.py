@@ -76,7 +76,7 @@ class DemoSummary:
     n_episodes: int
     n_transitions: int
     action_dim: int
-    state_dim: int
+    state_dims: tuple[int, ...]  # the simulator state's sizes: soft-body ones vary with the particle count
 
 
 def _load_json(path: Path) -> dict[str, Any]:
@@ -216,7 +216,8 @@ class DemoSet:
         Raises DemoError naming the file and the first broken episode, with the count of the others.
         """
         problems: list[tuple[str, str]] = []
-        shapes: dict[str, set[int]] = {"action": set(), "state": set()}
+        action_dims: set[int] = set()
+        state_dims: set[int] = set()
         n_transitions = 0
         for episode_id in self._records:
             try:
@@ -225,8 +226,8 @@ class DemoSet:
                 problems.append((str(episode_id), str(exc)))
                 continue
             n_transitions += n_steps
-            shapes["action"].add(action_dim)
-            shapes["state"].add(state_dim)
+            action_dims.add(action_dim)
+            state_dims.add(state_dim)
         listed = {f"{_GROUP_PREFIX}{episode_id}" for episode_id in self._records}
         for name in sorted(set(self._h5.keys()) - listed):
             problems.append((name, f"{self.h5_path}: group {name} has no record in {self.json_path.name}"))
@@ -235,12 +236,12 @@ class DemoSet:
             others = [label for label, _ in problems[1:]]
             more = f" (and {len(others)} more broken: {', '.join(others[:10])})" if others else ""
             raise DemoError(first + more)
-        for name, dims in shapes.items():
-            if len(dims) > 1:
-                raise DemoError(f"{self.h5_path}: episodes disagree on the {name} dimension ({sorted(dims)})")
+        if len(action_dims) > 1:
+            dims = sorted(action_dims)
+            raise DemoError(f"{self.h5_path}: episodes disagree on the action dimension ({dims})")
         if not self._records:
             raise DemoError(f"{self.json_path}: the file lists no episodes")
-        return DemoSummary(len(self), n_transitions, shapes["action"].pop(), shapes["state"].pop())
+        return DemoSummary(len(self), n_transitions, action_dims.pop(), tuple(sorted(state_dims)))
 
     def close(self) -> None:
         self._h5.close()

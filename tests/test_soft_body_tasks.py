@@ -8,19 +8,23 @@ The Hang-v0 demo is about 200 simulator steps of about 2.5 s each here, and its 
 all again, so these tests run on the second pytest worker, beside the rest of the suite
 (``ALONGSIDE_FILES`` in conftest.py).
 
-Excavate-v0's expert is not run through learner.main here: its demo and conversion would be about 20
-minutes of simulation, past CI's budget. Its plan is checked without physics instead.
+Excavate-v0's demo and its conversion would be about 20 minutes of simulation, past CI's budget, so its
+demo is recorded straight into shards (``actors.record``: one simulation, the transitions of generate +
+convert, as ``tests/test_record.py`` checks) and ``learner.main`` trains and evaluates from them; the
+conversion of its demos is measured in docs/experts.md. Its plan is also checked without physics.
 """
 
 from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
-from test_learner_main import learner
+from test_learner_main import REPO, learner
 
 from common.jsonl import read_jsonl
 from common.run_files import RunFiles
@@ -66,6 +70,30 @@ def test_a_soft_body_task_trains_from_its_own_expert_demo(task, tmp_path):
     best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
     assert best["metadata"]["env"]["task"] == task
 
+
+@pytest.mark.slow
+def test_excavate_trains_from_a_recorded_expert_demo(tmp_path):
+    """Excavate-v0: an expert demo recorded into shards (a success, no clipped step) -> GP2E training
+    through learner.main -> one evaluation episode."""
+    shards, run_dir = tmp_path / "shards", tmp_path / "run"
+    seed = 7003  # the shortest demo (156 steps) of the measured seeds 7000-7009
+    recorded = subprocess.run(
+        [sys.executable, "-m", "actors.record", "--task", "Excavate-v0", "--episodes", "1", "--seed",
+         str(seed), "--out", str(shards), "--workers", "1", "--n-points", "256", "--frame", "ee",
+         "--sim-device", "cpu"], cwd=REPO, capture_output=True, text=True, timeout=3600)
+    assert recorded.returncode == 0, recorded.stderr[-3000:]
+    kept = re.search(r"recorded (\d+) episodes .* excluded (\d+), .* clipped steps (\d+);", recorded.stdout)
+    assert kept and kept.groups() == ("1", "0", "0"), recorded.stdout[-3000:]
+    result = learner("--run-dir", str(run_dir), "--set", "env.task=Excavate-v0", *SMALL_SOFT_BODY_RUN,
+                     "--set", f"data.shards={shards}", "--set", "data.generate_episodes=0", timeout=3600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
+    assert steps and max(steps) == 20
+    evaluations = read_jsonl(RunFiles(run_dir).eval_log)
+    assert evaluations and all([r["seed"] for r in e["results"]] == [100_000] for e in evaluations)
+    summary = json.loads(RunFiles(run_dir).summary.read_text())
+    best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
+    assert best["metadata"]["env"]["task"] == "Excavate-v0"
 
 
 @pytest.fixture(scope="module")
@@ -144,3 +172,4 @@ def _plan_step(actions):
             taken.append(np.asarray(next(actions)))
         except StopIteration as stop:
             return taken, stop.value
+

@@ -17,10 +17,10 @@ def pytest_xdist_make_scheduler(config, log):
     worker's own Ray cluster), the data-parallel runs (three short learner runs, each on a Ray of its
     own), the soft-body tasks through learner.main (a Hang-v0 expert demo and its conversion, about 24
     minutes; an Excavate-v0 demo of 156 steps recorded into shards) and the CUDA build check (about 1.5
-    minutes): beside the rest they no longer add their length to the suite's, and the rest keeps its one-
-    test-at-a-time load on its Ray cluster. Measured with ``--durations=0`` on 2 cores at 4c96781 (beside
-    a simulation job), the rest took 2,516 s and these files 2,356 s with the CUDA check on the other
-    side: moved here, the shares are 2,427 s and 2,445 s.
+    minutes): beside the rest they no longer add their length to the suite's, and the rest keeps its
+    one-test-at-a-time load on its Ray cluster. Measured with ``--durations=0`` on 2 cores at 4c96781
+    (beside a simulation job), the rest took 2,516 s and these files 2,356 s with the CUDA check on the
+    other side: moved here, the shares are 2,427 s and 2,445 s.
     (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer rename.)
     """
     from xdist.scheduler import LoadScopeScheduling

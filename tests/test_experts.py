@@ -111,8 +111,8 @@ def test_failed_episodes_are_dropped_and_counted(ray_cluster, tmp_path: Path, ca
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--task", "Pour-v0", "--out", "OUT"],
-         "no scripted expert; experts exist for PickCube-v0, Fill-v0, Hang-v0, Excavate-v0"),
+        (["--task", "Pinch-v0", "--out", "OUT"],
+         "no scripted expert; experts exist for PickCube-v0, Fill-v0, Hang-v0, Excavate-v0, Pour-v0"),
         (["--task", "PickCube-v0", "--episodes", "0", "--out", "OUT"], "--episodes must be at least 1"),
         (["--task", "PickCube-v0", "--workers", "0", "--out", "OUT"], "--workers must be at least 1"),
         (["--task", "PickCube-v0", "--max-steps", "0", "--out", "OUT"], "--max-steps must be at least 1"),

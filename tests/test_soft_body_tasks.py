@@ -96,15 +96,19 @@ def test_excavate_trains_from_a_recorded_expert_demo(tmp_path):
     assert best["metadata"]["env"]["task"] == "Excavate-v0"
 
 
-@pytest.fixture(scope="module")
-def excavate_env():
+def _planning_env(task: str):
+    """The task's env in the experts' control mode, without observations: for plans checked by IK only."""
     from common.envs import EnvConfig
     from common.envs.factory import make_raw_env
 
-    env = make_raw_env(EnvConfig(task="Excavate-v0", control_mode="pd_joint_pos", sim_device="cpu"),
-                       obs_mode="none")
+    env = make_raw_env(EnvConfig(task=task, control_mode="pd_joint_pos", sim_device="cpu"), obs_mode="none")
     yield env
     env.close()
+
+
+@pytest.fixture(scope="module")
+def excavate_env():
+    yield from _planning_env("Excavate-v0")
 
 
 @pytest.mark.slow
@@ -173,3 +177,76 @@ def _plan_step(actions):
         except StopIteration as stop:
             return taken, stop.value
 
+
+@pytest.fixture(scope="module")
+def pour_env():
+    yield from _planning_env("Pour-v0")
+
+
+@pytest.mark.slow
+def test_the_pour_plan_tilts_along_the_closing_line_within_reach_on_ten_seeds(pour_env):
+    """The Pour-v0 plan, IK only, with the beaker reporting itself full after the deepest tilt: the tilt
+    turns the bottle about the hand's approach axis (about the fingers' closing line the grasp lets it
+    turn), every joint target respects the joint limits (pinocchio's IK alone reached joint 7 at -4.05
+    rad, past its -2.90 limit, on 9 of these seeds), the joint steps keep the demos convertible, and the
+    plan leaves time in the 350-step episode for the flow and the settling."""
+    import actors.experts.pour as pour
+    from actors.experts.motion import MAX_JOINT_STEP, ArmIK
+
+    env, expert = pour_env, pour.PourExpert()
+    base = env.unwrapped
+    limits = base.agent.robot.get_qlimits()[:7]
+    for seed in range(10):
+        env.reset(seed=seed)
+        ik = ArmIK(env, "panda_hand_tcp")
+        closing = ik.link_pose().to_transformation_matrix()[:3, 1]
+        hand_in_bottle = base.source_container.pose.inv() * ik.link_pose()
+        direction = expert.pour_direction(base, ik, hand_in_bottle)
+        assert abs(direction @ closing) > 0.99 and direction[2] == 0, (seed, direction, closing)
+        bottle = expert.beside(base, direction)
+        carry, _ = _plan_step(expert._move(ik, hand_in_bottle, expert.carry_path(base, bottle, direction)))
+        deeper = expert.tilts(bottle, direction, expert.carry_tilt, expert.max_tilt, expert.tilt_step)
+        tilt, deepest = _plan_step(expert._move(ik, hand_in_bottle, deeper))
+        back, _ = _plan_step(expert._move(ik, hand_in_bottle,
+                                          expert.tilts(bottle, direction, expert.max_tilt, 0.0,
+                                                       expert.upright_step)))
+        joints = np.array([*carry, *tilt, *back])[:, :7]
+        assert ((joints >= limits[:, 0]) & (joints <= limits[:, 1])).all(), seed
+        assert np.abs(np.diff(joints, axis=0)).max() <= MAX_JOINT_STEP + 1e-9, seed
+        assert expert.grasp_steps + len(joints) < 290, (seed, len(joints))
+        mouth = deepest.to_transformation_matrix()[:3, :3] @ [0, 0, pour.BOTTLE_MOUTH_HEIGHT] + deepest.p
+        beaker = base.target_beaker.pose.p
+        assert np.linalg.norm((mouth - beaker)[:2]) < pour.BEAKER_INNER_RADIUS, seed
+
+
+@pytest.mark.slow
+def test_the_pour_holds_its_tilt_while_the_liquid_flows_and_stops_ahead_of_the_count(pour_env,
+                                                                                    monkeypatch):
+    """Counts faked without physics: nothing flows for 5 tilt poses, then 20 particles a step arrive.
+    The tilt must hold from then on (a tilt pours until the surface reaches the lip, so a deeper one would
+    pour more than asked), and the tilt back must start once the count plus ``flow_lag`` steps of the
+    current flow reaches the stop count, not when the count alone does."""
+    import actors.experts.pour as pour
+    from actors.experts.motion import ArmIK
+
+    env, expert = pour_env, pour.PourExpert()
+    env.reset(seed=0)
+    base = env.unwrapped
+    ik = ArmIK(env, "panda_hand_tcp")
+    hand_in_bottle = base.source_container.pose.inv() * ik.link_pose()
+    direction = expert.pour_direction(base, ik, hand_in_bottle)
+    bottle = expert.beside(base, direction)
+    _plan_step(expert._move(ik, hand_in_bottle, expert.carry_path(base, bottle, direction)))
+    counts = iter([0] * 6 + [20 * i for i in range(1, 1000)])
+    monkeypatch.setattr(pour, "_in_beaker", lambda _: next(counts))
+    stop = 1000.0
+    actions, last = _plan_step(expert.pour(base, ik, hand_in_bottle, bottle, direction, stop))
+    arm = np.array(actions)[:, :7]
+    moving = np.abs(np.diff(arm, axis=0)).max(axis=1) > 0
+    flow_starts = int(np.flatnonzero(moving).max()) + 1
+    assert 5 <= flow_starts <= 10 and not moving[flow_starts:].any()
+    poured = 20 * (len(actions) - 5)
+    assert stop - expert.flow_lag * 20 - 20 <= poured < stop, (poured, len(actions))
+    assert isinstance(last, float)
+    tilted_by = last - expert.carry_tilt
+    assert 5 * expert.tilt_step - 1e-9 <= tilted_by <= 10 * expert.tilt_step + 1e-9, tilted_by

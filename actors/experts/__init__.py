@@ -11,6 +11,7 @@ _EXPERTS = {
     "Fill-v0": "actors.experts.fill:FillExpert",
     "Hang-v0": "actors.experts.hang:HangExpert",
     "Excavate-v0": "actors.experts.excavate:ExcavateExpert",
+    "Pour-v0": "actors.experts.pour:PourExpert",
 }
 EXPERT_TASKS = tuple(_EXPERTS)
 

@@ -48,11 +48,18 @@ class ArmIK:
         self.mask[self.arm_joints] = 1
         self.full_qpos = self.robot.get_qpos().astype(np.float64)
         self.command = self.arm_qpos
+        self.arm_limits = self.robot.get_qlimits()[self.arm_joints]
 
     @property
     def arm_qpos(self) -> np.ndarray:
         """The arm part of the last solution (the current joints before the first solve)."""
         return self.full_qpos[self.arm_joints].copy()
+
+    def within_limits(self) -> bool:
+        """Whether the last solution respects the arm's joint limits (pinocchio's IK ignores them, and
+        the simulator would stop a joint at its limit short of the target)."""
+        qpos = self.arm_qpos
+        return bool(np.all((qpos >= self.arm_limits[:, 0]) & (qpos <= self.arm_limits[:, 1])))
 
     def link_pose(self) -> sapien.Pose:
         """The link's current world pose in the simulator."""

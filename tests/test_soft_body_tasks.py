@@ -250,3 +250,15 @@ def test_the_pour_holds_its_tilt_while_the_liquid_flows_and_stops_ahead_of_the_c
     assert isinstance(last, float)
     tilted_by = last - expert.carry_tilt
     assert 5 * expert.tilt_step - 1e-9 <= tilted_by <= 10 * expert.tilt_step + 1e-9, tilted_by
+
+
+@pytest.mark.slow
+def test_arm_ik_reports_a_solution_past_a_joint_limit(pour_env):
+    """pinocchio's IK returns joint 7 past its limit without complaint; ``within_limits`` says so."""
+    from actors.experts.motion import ArmIK
+
+    pour_env.reset(seed=0)
+    ik = ArmIK(pour_env, "panda_hand_tcp")
+    assert ik.within_limits()
+    ik.full_qpos[ik.arm_joints[6]] = -4.05
+    assert not ik.within_limits()

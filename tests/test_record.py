@@ -91,7 +91,7 @@ def test_failed_expert_episode_is_excluded_with_its_reason(ray_cluster, tmp_path
 
 
 @pytest.mark.parametrize(("extra", "message"), [
-    (["--task", "Pour-v0"], "no scripted expert"),
+    (["--task", "Pinch-v0"], "no scripted expert"),
     (["--task", "PickCube-v0", "--control-mode", "pd_ee_delta_pose"], "invalid choice"),
     (["--task", "PickCube-v0", "--episodes", "0"], "--episodes must be at least 1"),
     (["--task", "PickCube-v0", "--frame", "camera"], "invalid choice"),

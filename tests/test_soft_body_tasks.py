@@ -62,13 +62,7 @@ def test_a_soft_body_task_trains_from_its_own_expert_demo(task, tmp_path):
     assert converted and converted.groups() == ("1", "0", "0"), result.stdout[-3000:]
     manifest = json.loads((tmp_path / "shards" / "manifest.json").read_text())
     assert manifest["meta"]["task"] == task and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
-    steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
-    assert steps and max(steps) == 20
-    evaluations = read_jsonl(RunFiles(run_dir).eval_log)
-    assert evaluations and all([r["seed"] for r in e["results"]] == [100_000] for e in evaluations)
-    summary = json.loads(RunFiles(run_dir).summary.read_text())
-    best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
-    assert best["metadata"]["env"]["task"] == task
+    _assert_trained_and_evaluated(run_dir, task)
 
 
 @pytest.mark.slow
@@ -87,13 +81,19 @@ def test_excavate_trains_from_a_recorded_expert_demo(tmp_path):
     result = learner("--run-dir", str(run_dir), "--set", "env.task=Excavate-v0", *SMALL_SOFT_BODY_RUN,
                      "--set", f"data.shards={shards}", "--set", "data.generate_episodes=0", timeout=3600)
     assert result.returncode == 0, result.stderr[-3000:]
+    _assert_trained_and_evaluated(run_dir, "Excavate-v0")
+
+
+def _assert_trained_and_evaluated(run_dir, task: str) -> None:
+    """The small run trained its 20 steps, evaluated on the first evaluation seed only, and chose a
+    best checkpoint of this task."""
     steps = [record["step"] for record in read_jsonl(RunFiles(run_dir).train_log)]
     assert steps and max(steps) == 20
     evaluations = read_jsonl(RunFiles(run_dir).eval_log)
     assert evaluations and all([r["seed"] for r in e["results"]] == [100_000] for e in evaluations)
     summary = json.loads(RunFiles(run_dir).summary.read_text())
     best = torch.load(run_dir / summary["best_checkpoint"], weights_only=True)
-    assert best["metadata"]["env"]["task"] == "Excavate-v0"
+    assert best["metadata"]["env"]["task"] == task
 
 
 def _planning_env(task: str):

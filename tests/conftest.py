@@ -5,22 +5,21 @@ import os
 
 import pytest
 
-ALONGSIDE_FILES = ("tests/test_fill_expert.py", "tests/test_data_parallel.py",
-                   "tests/test_soft_body_tasks.py", "tests/test_gpu_path.py")
+ALONGSIDE_FILES = ("tests/test_data_parallel.py", "tests/test_soft_body_tasks.py", "tests/test_gpu_path.py")
 
 
 def pytest_xdist_make_scheduler(config, log):
     """Two pytest workers (``-n 2`` in pyproject.toml): the files in ALONGSIDE_FILES run on one, every
     other test runs on the other in its usual order, one at a time as before.
 
-    Those files hold the Fill-v0 expert test (a single-core simulation of about 10 minutes, on that
-    worker's own Ray cluster), the data-parallel runs (three short learner runs, each on a Ray of its
-    own), the soft-body tasks through learner.main (a Hang-v0 expert demo and its conversion, about 24
-    minutes; an Excavate-v0 demo of 156 steps recorded into shards) and the CUDA build check (about 1.5
-    minutes): beside the rest they no longer add their length to the suite's, and the rest keeps its
-    one-test-at-a-time load on its Ray cluster. Measured with ``--durations=0`` on 2 cores at 4c96781
-    (beside a simulation job), the rest took 2,516 s and these files 2,356 s with the CUDA check on the
-    other side: moved here, the shares are 2,427 s and 2,445 s.
+    Those files hold the soft-body tasks through learner.main (a Hang-v0 expert demo and its conversion,
+    about 24 minutes on a busy machine; an Excavate-v0 demo of 156 steps recorded into shards, which added
+    about 16 minutes to CI), the data-parallel runs (three short learner runs, each on a Ray of its own) and
+    the CUDA build check (about 1.5 minutes): beside the rest they do not add their length to the suite's,
+    and the rest keeps its one-test-at-a-time load on its Ray cluster. The Fill-v0 expert test (a
+    single-core simulation of about 10 minutes) ran on this side too until the Excavate-v0 test came: CI
+    then took 2,608 s against 1,614 s before, so the alongside side had become the longer one by about the
+    Excavate test's length, and Fill-v0 moved to the other side to even them out.
     (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer rename.)
     """
     from xdist.scheduler import LoadScopeScheduling

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The canary ablation of docs/results.md: one row per learning option, each a short run from the same
 # data (configs/results/canary_learn.toml; run docs/results/run_canary_learn.sh first to make it), trained
-# for STEPS steps with one evaluation at the end, then its checkpoint evaluated on EPISODES unseen seeds.
+# for STEPS steps with one evaluation at the end, then its checkpoint evaluated on EPISODES unseen seeds;
+# a GP2E row also gets evaluator.diagnose's attention measurements (diagnose_attention.json).
 # Usage: bash docs/results/run_ablation.sh [ROWS...]   (default: every row; STEPS=3000 EPISODES=50)
 # Reruns skip finished rows.
 set -euo pipefail
@@ -46,4 +47,9 @@ for row in "${ROWS[@]}"; do
   [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes "$EPISODES" \
     --seeds 1 --workers 2 --max-episode-steps 200 --label "$row" --json "$run/eval_best.json" \
     | tee "$run/eval_best.txt"
+  if [ "${METHOD[$row]}" = III ] && [ ! -f "$run/diagnose_attention.json" ]; then
+    $PY -m evaluator.diagnose --checkpoint "$run/best.pt" --shards data/canary_v2/shards \
+      --demos data/canary_v2/demos/trajectory.h5 --episodes 1 --max-episode-steps 1 \
+      --json "$run/diagnose_attention.json" | grep -A2 "^attention" | sed "s|^|$row: |"
+  fi
 done

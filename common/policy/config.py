@@ -29,7 +29,8 @@ class GP2EConfig:
     fourier_init_scale: float = 10.0
     # Std of the initial Fourier amplitudes: at 0.02 the bias starts with a logit spread of ~0.05 and,
     # measured on the canary, stays there while the content logits grow to 3-5. Larger values (or a
-    # larger learning rate for the bias, position_bias_lr_scale) let it shape the attention.
+    # larger learning rate for the bias, position_bias_lr_scale) let it shape the logits: 0.3 with 10x
+    # the learning rate reached a spread of 0.8, but no higher canary success (docs/results.md).
     position_bias_init_std: float = 0.02
     # The position bias parameters learn at trainer.lr times this.
     position_bias_lr_scale: float = 1.0

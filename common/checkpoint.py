@@ -8,6 +8,9 @@ the restricted unpickler can read it and a checkpoint can never run code on load
 
 ``metadata`` holds plain values the driver adds, such as the env config the policy was trained for.
 
+``model`` is the policy to deploy. A run that keeps a moving average of its weights (``trainer.ema_decay``)
+deploys the average there and adds ``training_model``, the weights it trains on, for resuming.
+
 ``rng`` holds the torch (and CUDA), numpy and python generator states.
 
 Checkpoints from before the policy had a state encoder (no ``state_encoder.*`` weights) still load: they

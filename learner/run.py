@@ -206,7 +206,7 @@ class Run:
         self.state.last_submitted_step = self.trainer.step
         self.save_state()
         handed = time.perf_counter()
-        self.evaluator.submit(weights, self._to_numpy(self.trainer.policy.state_dict()))
+        self.evaluator.submit(weights, self._to_numpy(self.trainer.deployed_policy.state_dict()))
         self._count_eval_wait(time.perf_counter() - handed)
         from common import metrics
 

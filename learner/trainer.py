@@ -4,8 +4,15 @@ MSE between the policy's mean and the demo action, Adam with a constant learning
 256, no gradient clipping. Options beyond the baseline: ``gripper_loss_weight`` weighs the gripper's
 action dimension in the training loss (the binary gripper holds most of the action variance, so it
 dominates an unweighted MSE; the weights are normalised to a mean of 1, and the validation loss stays
-the plain MSE so runs remain comparable), a cosine learning-rate decay, and bf16 autocast, on by
-default where the CPU has bf16 matrix units (AMX or AVX-512 BF16) or the GPU supports bf16.
+the plain MSE so runs remain comparable), a cosine learning-rate decay, bf16 autocast, on by default
+where the CPU has bf16 matrix units (AMX or AVX-512 BF16) or the GPU supports bf16, and an exponential
+moving average of the weights (``ema_decay``).
+
+With the average on, it is the policy the run deploys: validation, the evaluator's versions and a
+checkpoint's ``model`` are the averaged weights, so ``evaluator.main`` and the env actors use it
+unchanged; the weights being trained are kept beside them as ``training_model`` for resuming. Why: with
+BC from a few hundred demos, success swings from one checkpoint to the next while the loss barely moves,
+and an average of the recent weights is a smoother policy than any one of them.
 
 At the start of a fresh run the policy's state encoder is fitted to the training split's state
 statistics (``common.policy.state``).
@@ -22,6 +29,7 @@ ends with the same weights as one that never stopped.
 from __future__ import annotations
 
 import contextlib
+import copy
 import ctypes
 import logging
 import math
@@ -69,6 +77,9 @@ class TrainerConfig:
     lr_schedule: Literal["constant", "cosine"] = "constant"
     lr_decay_steps: int = 10000
     lr_min_fraction: float = 0.05
+    # Exponential moving average of the weights, deployed in their place (0: off). The decay ramps up
+    # as min(ema_decay, (1 + step) / (10 + step)), so the early average follows the fast-moving weights.
+    ema_decay: float = 0.0
     # torch.compile the training forward; meant for GPUs, off by default.
     compile: bool = False
     # torch.use_deterministic_algorithms (warn-only, so a GPU op without a deterministic kernel still runs).
@@ -81,6 +92,8 @@ class TrainerConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if not self.gripper_loss_weight > 0 or not math.isfinite(self.gripper_loss_weight):
             raise ValueError(f"gripper_loss_weight must be positive, got {self.gripper_loss_weight}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.lr_min_fraction <= 1.0:
             raise ValueError(f"lr_min_fraction must be in [0, 1], got {self.lr_min_fraction}")
         for name in ("batch_size", "updates_per_round", "validation_batch_size", "lr_decay_steps"):
@@ -163,6 +176,7 @@ class Trainer:
             mean, std = source.state_statistics()
             self.policy.state_encoder.fit(mean, std, source.qvel_dims)
         self.policy.to(self.device)
+        self.averaged = self._new_average() if config.ema_decay > 0 else None
         self.loss_weights = self._loss_weights(config.gripper_loss_weight, source)
         self.train_forward = torch.compile(self.policy) if config.compile else self.policy
         self.step = 0
@@ -171,6 +185,23 @@ class Trainer:
         self.batch_size = config.batch_size
         self.updates_per_round = config.updates_per_round
         self.metadata: dict[str, Any] = {}  # plain values saved with checkpoints (e.g. the env config)
+
+    def _new_average(self) -> torch.nn.Module:
+        average = copy.deepcopy(self.policy)
+        average.requires_grad_(False)
+        return average
+
+    @property
+    def deployed_policy(self) -> torch.nn.Module:
+        """The policy this run evaluates, validates and checkpoints as ``model``: the average when on."""
+        return self.averaged if self.averaged is not None else self.policy
+
+    @torch.no_grad()
+    def _update_average(self) -> None:
+        """One EMA step after the update of ``self.step`` (a function of the step, so resuming is exact)."""
+        decay = min(self.config.ema_decay, (1 + self.step) / (10 + self.step))
+        for average, current in zip(self.averaged.parameters(), self.policy.parameters(), strict=True):
+            average.lerp_(current, 1.0 - decay)
 
     def _loss_weights(self, gripper_weight: float, source: BatchSource) -> torch.Tensor | None:
         """Per-action-dimension weights with mean 1, or None for the plain MSE."""
@@ -233,6 +264,8 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.averaged is not None:
+            self._update_average()
         return loss.detach()
 
     def train_updates(self) -> float:
@@ -271,13 +304,15 @@ class Trainer:
 
     @torch.no_grad()
     def validation_loss(self) -> float | None:
-        """Mean squared error over every held-out sample; None without a validation split."""
-        self.policy.eval()
+        """Mean squared error of the deployed policy over every held-out sample; None without a
+        validation split."""
+        policy = self.deployed_policy
+        policy.eval()
         squared_error, count = 0.0, 0
         for numpy_batch in self.source.validation_batches(self.config.validation_batch_size):
             batch = self.to_device(numpy_batch)
             with self._autocast():
-                mean = self.policy(batch)
+                mean = policy(batch)
             squared_error += F.mse_loss(mean.float(), batch["action"], reduction="sum").item()
             count += batch["action"].numel()
         return squared_error / count if count else None
@@ -302,9 +337,11 @@ class Trainer:
                              self.policy.head.action_high.tolist())
 
     def checkpoint(self) -> dict[str, Any]:
+        averaged = {} if self.averaged is None else {"training_model": self.policy.state_dict()}
         return {
             "format": CHECKPOINT_FORMAT,
-            "model": self.policy.state_dict(),
+            "model": self.deployed_policy.state_dict(),
+            **averaged,
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
             "stage": self.stage,
@@ -326,7 +363,11 @@ class Trainer:
         self._restore_weights(load_checkpoint(path, map_location=self.device), optimizer)
 
     def _restore_weights(self, payload: dict[str, Any], optimizer: bool) -> None:
-        self.policy.load_state_dict(payload["model"])
+        """The trained weights, and the average from ``model`` where this trainer keeps one (a checkpoint
+        saved without an average starts it at its weights)."""
+        self.policy.load_state_dict(payload.get("training_model", payload["model"]))
+        if self.averaged is not None:
+            self.averaged.load_state_dict(payload["model"])
         if optimizer:
             self.optimizer.load_state_dict(payload["optimizer"])
 

@@ -36,6 +36,7 @@ class ScriptedEvaluator:
         self.successes = successes
         self.hold = hold
         self.submitted: list[WeightsVersion] = []
+        self.weights: list[dict[str, np.ndarray]] = []
         self.pending: dict[int, WeightsVersion] = {}
         self.ready: list[int] = []
         self.total_deaths = 0
@@ -44,6 +45,7 @@ class ScriptedEvaluator:
     def submit(self, version: WeightsVersion, weights) -> None:
         assert isinstance(weights["head.action_low"], np.ndarray)
         self.submitted.append(version)
+        self.weights.append(weights)
         self.pending[version.version] = version
         if not self.hold:
             self.ready.append(version.version)
@@ -123,6 +125,17 @@ def test_versions_reach_the_controller_in_order_whatever_order_they_finish(tmp_p
     run.observe_finished()
     assert observed(run) == [1, 2, 3]
     assert [v.step for v in evaluator.submitted] == [2, 4, 6]
+
+
+def test_with_a_weight_average_the_evaluator_gets_the_average_that_the_version_file_deploys(tmp_path):
+    run, evaluator = start(tmp_path, config_with("trainer.ema_decay=0.9"), hold=True)
+    run.trainer.train_round()
+    run.submit_evaluation(force=True)
+    deployed = load_checkpoint(run.files.version(1))["model"]
+    name = "head.mlp.0.weight"
+    np.testing.assert_array_equal(evaluator.weights[0][name], deployed[name].numpy())
+    assert not np.array_equal(evaluator.weights[0][name], run.trainer.policy.state_dict()[name].numpy())
+    run.close()
 
 
 def test_a_backed_up_evaluator_skips_versions_and_counts_them(tmp_path):

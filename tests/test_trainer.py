@@ -263,3 +263,51 @@ def test_a_damaged_checkpoint_is_a_one_line_user_error(source, tmp_path, damage,
     assert run_cli(evaluator_main.main, ["--checkpoint", str(path)]) == 2
     error = capsys.readouterr().err
     assert error.startswith("error: ") and len(error.strip().splitlines()) == 1 and str(path) in error
+
+
+def test_the_weight_average_follows_its_ramped_decay_and_is_what_the_checkpoint_deploys(source, tmp_path):
+    trainer = Trainer(small_config(ema_decay=0.9, updates_per_round=1), SMALL_GP2E, source, seed=3)
+    initial = {name: value.clone() for name, value in trainer.policy.named_parameters()}
+    trainer.train_round()  # step 0's decay is min(0.9, 1 / 10)
+    for name, value in trainer.averaged.named_parameters():
+        expected = 0.1 * initial[name] + 0.9 * dict(trainer.policy.named_parameters())[name]
+        torch.testing.assert_close(value, expected, rtol=1e-6, atol=1e-6)
+    trainer.train_round()
+    assert not torch.equal(trainer.averaged.head.mlp[0].weight, trainer.policy.head.mlp[0].weight)
+
+    path = trainer.save(tmp_path / "c.pt")
+    payload = torch.load(path, weights_only=True)
+    assert set(payload) == CHECKPOINT_KEYS | {"training_model"}
+    batch = {key: torch.from_numpy(value) for key, value in source.train_batch(5, 99).items()}
+    deployed = policy_from_checkpoint(path).act(batch)
+    torch.testing.assert_close(deployed, trainer.averaged.act(batch), rtol=0, atol=0)
+    assert not torch.equal(deployed, trainer.policy.act(batch))
+    validation_loss = trainer.validation_loss()
+    with torch.no_grad():
+        errors = [torch.square(trainer.averaged(trainer.to_device(part)) - torch.from_numpy(part["action"]))
+                  for part in source.validation_batches(1000)]
+    assert validation_loss == pytest.approx(torch.cat(errors).mean().item(), rel=1e-6)
+
+
+def test_a_run_with_the_weight_average_resumes_and_reloads_exactly(source, tmp_path):
+    config = small_config(ema_decay=0.95)
+    uninterrupted = Trainer(config, PolicyConfig(), source, seed=4)
+    uninterrupted.train_round()
+    uninterrupted.save(tmp_path / "best.pt")
+    uninterrupted.train_round()
+    uninterrupted.save(tmp_path / "later.pt")
+    uninterrupted.train_round()
+
+    resumed = Trainer.load(tmp_path / "later.pt", source)
+    resumed.train_round()
+    assert_same_training_state(uninterrupted, resumed)
+    for (name, x), (_, y) in zip(uninterrupted.averaged.state_dict().items(),
+                                 resumed.averaged.state_dict().items(), strict=True):
+        assert torch.equal(x, y), name
+
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    resumed.load_weights(tmp_path / "best.pt")
+    assert all(torch.equal(best["model"][k], v) for k, v in resumed.averaged.state_dict().items())
+    assert all(torch.equal(best["training_model"][k], v) for k, v in resumed.policy.state_dict().items())
+    with pytest.raises(ValueError, match="ema_decay"):
+        small_config(ema_decay=1.0)

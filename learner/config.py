@@ -62,6 +62,8 @@ class DataSection:
     # env.n_points subset for every batch.
     stored_points_factor: int = 2
     xyz_jitter: float = 0.0  # m, std of Gaussian noise on the training clouds
+    # false: every transition keeps one fixed subset of its stored cloud (the first env.n_points).
+    resample_points: bool = True
 
     def __post_init__(self):
         if not 0 <= self.val_fraction < 1:

@@ -120,5 +120,6 @@ def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataS
     goal_points = env.effective_goal_points
     config = LoaderConfig(val_fraction=data.val_fraction, split_seed=data.split_seed,
                           max_resident_transitions=data.max_resident_transitions, points=env.n_points,
-                          goal_points=goal_points > 0, xyz_jitter=data.xyz_jitter)
+                          goal_points=goal_points > 0, xyz_jitter=data.xyz_jitter,
+                          resample_points=data.resample_points)
     return ShardBatchSource([shard_dir], seed=seed, config=config)

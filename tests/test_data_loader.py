@@ -253,6 +253,16 @@ def test_validation_takes_the_first_points_and_goal_points_can_be_dropped(goal_d
         assert np.all(source.train_batch(BATCH, 0)["rgb"] >= 0.0)
 
 
+def test_without_resampling_every_batch_takes_the_first_stored_points(goal_dataset_dir: Path) -> None:
+    with make_source(goal_dataset_dir, points=6, resample_points=False) as source:
+        for step in (0, 1, 5):
+            batch = source.train_batch(BATCH, step, include_ids=True)
+            for row in range(BATCH):
+                cloud = stored_cloud(int(batch["episode_id"][row]), int(batch["step_index"][row]))
+                assert np.abs(batch["xyz"][row, :6] - cloud[:6]).max() < 1e-3
+            assert np.all(batch["rgb"][:, 6:] == -1.0)
+
+
 def test_xyz_jitter_moves_scene_points_only(goal_dataset_dir: Path) -> None:
     with make_source(goal_dataset_dir, xyz_jitter=0.01) as jittered, make_source(goal_dataset_dir) as plain:
         noisy, clean = jittered.train_batch(BATCH, 3), plain.train_batch(BATCH, 3)
@@ -298,13 +308,16 @@ def test_learner_split_does_not_move_with_the_run_seed(goal_dataset_dir: Path) -
     first = open_training_source(env, goal_dataset_dir, 0, data)
     second = open_training_source(env, goal_dataset_dir, 7, data)
     other_split = open_training_source(env, goal_dataset_dir, 0, DataSection(val_fraction=0.2, split_seed=1))
+    fixed = open_training_source(env, goal_dataset_dir, 0,
+                                 DataSection(val_fraction=0.2, resample_points=False))
     try:
         assert first.validation_episodes == second.validation_episodes
         assert other_split.validation_episodes != first.validation_episodes
         assert first.points_per_obs == 8  # goal points dropped: the env does not ask for them
         assert not np.array_equal(first.train_batch(BATCH, 0)["state"], second.train_batch(BATCH, 0)["state"])
+        assert first.point_sampler.resample and not fixed.point_sampler.resample
     finally:
-        for source in (first, second, other_split):
+        for source in (first, second, other_split, fixed):
             source.close()
 
 

@@ -24,7 +24,9 @@ Points. Shards may store more points per cloud than the policy sees (``points``)
 then gets a fresh random subset of its stored cloud at every step (and of its goal cloud, if any), drawn
 from ``(seed, step)`` like the rest of the batch, plus optional Gaussian xyz jitter of ``xyz_jitter`` m on
 the scene points. Goal-marker points are kept as they are, or dropped when ``goal_points`` is off.
-Validation takes the first ``points`` of each stored cloud (already a random subset), never jittered.
+Validation takes the first ``points`` of each stored cloud (already a random subset), never jittered;
+with ``resample_points`` off, so does training: each transition then has one fixed subset, as shards
+stored at ``points`` would give (the ablation of per-batch resampling).
 
 The train/validation split is by episode: ``round(val_fraction * episodes)`` episodes (at least one
 when val_fraction > 0, never all) with the smallest hash of (split_seed, source, episode id) are held
@@ -69,6 +71,8 @@ class LoaderConfig:
     # Keep the goal-marker points the shards carry (PickCube-v0 converted with --goal-points).
     goal_points: bool = True
     xyz_jitter: float = 0.0  # m, std of Gaussian noise on the training clouds' scene points
+    # Draw a fresh subset of the stored points for every training sample; off: always the first ``points``.
+    resample_points: bool = True
 
     def __post_init__(self) -> None:
         if self.points is not None and self.points < 1:
@@ -150,10 +154,11 @@ class PointSampler:
     keep_goal_points: bool
     xyz_jitter: float
     seed: int
+    resample: bool = True
 
     @classmethod
     def for_dataset(cls, meta: DatasetMeta, points: int | None, keep_goal_points: bool,
-                    xyz_jitter: float = 0.0, seed: int = 0) -> PointSampler:
+                    xyz_jitter: float = 0.0, seed: int = 0, resample: bool = True) -> PointSampler:
         """The sampler that hands ``points`` per cloud part of ``meta``'s shards to a policy."""
         points = meta.n_points if points is None else points
         if points > meta.n_points:
@@ -161,7 +166,7 @@ class PointSampler:
                              f"asked for; convert with --n-points {points} or more")
         return cls(stored=meta.n_points, points=points, cloud_parts=2 if meta.goal_cloud else 1,
                    goal_points=meta.goal_points, keep_goal_points=keep_goal_points, xyz_jitter=xyz_jitter,
-                   seed=seed)
+                   seed=seed, resample=resample)
 
     @property
     def cuts_nothing(self) -> bool:
@@ -197,7 +202,7 @@ class PointSampler:
         rng = np.random.default_rng([self.seed, _POINT_STREAM, step])
         size = batch["xyz"].shape[0]
         index = None
-        if self.points < self.stored:
+        if self.points < self.stored and self.resample:
             index = np.argpartition(rng.random((size, self.stored)), self.points - 1, axis=1)[:, :self.points]
         xyz, rgb = self._cut(batch["xyz"], batch["rgb"], index)
         if self.xyz_jitter:
@@ -287,7 +292,8 @@ class ShardBatchSource:
         self.action_high = np.asarray(meta.action_high, dtype=np.float32)
         try:
             self.point_sampler = PointSampler.for_dataset(meta, self.config.points, self.config.goal_points,
-                                                          self.config.xyz_jitter, seed)
+                                                          self.config.xyz_jitter, seed,
+                                                          self.config.resample_points)
         except ValueError as exc:
             raise ValueError(f"{path_list[0]}: {exc}") from None
         self.points_per_obs = self.point_sampler.points_per_obs

@@ -83,6 +83,8 @@ class DataParallelTrainer(Trainer):
         # The state encoder's buffers are fitted once and synced with the weights, not every forward.
         replica = DistributedDataParallel(self.policy, device_ids=device_ids, forward_sync_buffers=False)
         self.train_forward = torch.compile(replica) if self.config.compile else replica
+        if self.rank != 0:
+            self.averaged = None  # only rank 0 validates, hands versions out and saves the average
         self.out_of_sync = True
         return self
 

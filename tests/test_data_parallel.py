@@ -19,8 +19,9 @@ from common.jsonl import read_jsonl
 from common.run_files import RunFiles
 from learner.trainer import Trainer, TrainerConfig
 
-# Two rounds in stage one, then stage two with an odd batch (parts of 6 and 7) and a fresh optimizer.
-CONFIG = TrainerConfig(batch_size=16, updates_per_round=6, amp=False)
+# Two rounds in stage one, then stage two with an odd batch (parts of 6 and 7) and a fresh optimizer;
+# with a weight average, which rank 0 alone keeps.
+CONFIG = TrainerConfig(batch_size=16, updates_per_round=6, amp=False, ema_decay=0.9)
 STAGE_TWO = {"stage": 2, "batch_size": 13, "updates_per_round": 5, "reset_optimizer": True}
 
 
@@ -47,10 +48,13 @@ def data_parallel_rank(rank: int, port: int, results: str) -> None:
         losses = train_rounds(trainer)
         channel.send("stop")
         weights = {name: value.tolist() for name, value in trainer.policy.state_dict().items()}
+        average = {name: value.tolist() for name, value in trainer.averaged.state_dict().items()}
         with open(results, "w") as file:
-            json.dump({"losses": losses, "weights": weights, "step": trainer.step}, file)
+            json.dump({"losses": losses, "weights": weights, "average": average, "step": trainer.step}, file)
     else:
         trainer.follow()
+        with open(f"{results}.follower", "w") as file:
+            json.dump({"keeps_an_average": trainer.averaged is not None}, file)
     dist.destroy_process_group()
 
 
@@ -72,6 +76,10 @@ def test_two_ranks_train_exactly_the_batches_of_one_trainer(tmp_path, single_thr
     for name, value in alone.policy.state_dict().items():
         np.testing.assert_allclose(np.asarray(parallel["weights"][name], dtype=np.float32), value.numpy(),
                                    rtol=1e-3, atol=1e-5, err_msg=name)
+    for name, value in alone.averaged.state_dict().items():
+        np.testing.assert_allclose(np.asarray(parallel["average"][name], dtype=np.float32), value.numpy(),
+                                   rtol=1e-3, atol=1e-5, err_msg=name)
+    assert json.loads((tmp_path / "rank0.json.follower").read_text()) == {"keeps_an_average": False}
 
 
 def test_a_stage_batch_smaller_than_the_group_is_refused(single_thread):

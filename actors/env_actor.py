@@ -77,7 +77,7 @@ class EvalWorker:
     def run_episode(self, version: int, weights: list[Any], seed: int) -> dict[str, Any]:
         self.load_weights(version, weights)
         started = time.perf_counter()
-        rollout = play_episode(self.env, self.policy.act_on, seed, self.max_episode_steps)
+        rollout = play_episode(self.env, self.policy.episode_actor(), seed, self.max_episode_steps)
         wall_seconds = time.perf_counter() - started
         if self.metrics is not None:
             self.metrics.episode_done(wall_seconds)

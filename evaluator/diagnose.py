@@ -166,7 +166,7 @@ def closed_loop(env, policy, seed: int, max_steps: int) -> dict[str, Any]:
             distance = float(np.linalg.norm(np.asarray(raw.goal_pos) - raw.obj.pose.p))
             signals.setdefault("obj_to_goal_m", []).append(distance)
 
-    rollout = play_episode(env, policy.act_on, seed, max_steps, on_step=track)
+    rollout = play_episode(env, policy.episode_actor(), seed, max_steps, on_step=track)
     steps = rollout.steps
     return {"seed": seed, "success": rollout.success, "steps": steps,
             "grasped_fraction": grasped / steps if holds_object else None,

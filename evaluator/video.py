@@ -66,7 +66,7 @@ def record_episodes(checkpoint: str | Path, task: str, seeds: Iterable[int], out
             def grab(_info=None, frames=frames) -> None:
                 frames.append(render_frame(env, frame_size))
 
-            play_episode(env, policy.act_on, seed, max_steps, on_step=grab, on_reset=grab)
+            play_episode(env, policy.episode_actor(), seed, max_steps, on_step=grab, on_reset=grab)
             path = out / f"{task}-seed{seed}.gif"
             animation = io.BytesIO()
             frames[0].save(animation, format="GIF", save_all=True, append_images=frames[1:],

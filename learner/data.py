@@ -114,12 +114,14 @@ def check_training_shards(env: EnvConfig, shard_dir: Path, verify: bool = False)
         dataset.verify()
 
 
-def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataSection) -> ShardBatchSource:
-    """The loader over shards that ``check_training_shards`` accepts for this env."""
+def open_training_source(env: EnvConfig, shard_dir: Path, seed: int, data: DataSection,
+                         action_chunk: int = 1) -> ShardBatchSource:
+    """The loader over shards that ``check_training_shards`` accepts for this env, with the policy's
+    action chunk."""
     check_training_shards(env, shard_dir)
     goal_points = env.effective_goal_points
     config = LoaderConfig(val_fraction=data.val_fraction, split_seed=data.split_seed,
                           max_resident_transitions=data.max_resident_transitions, points=env.n_points,
                           goal_points=goal_points > 0, xyz_jitter=data.xyz_jitter,
-                          resample_points=data.resample_points)
+                          resample_points=data.resample_points, action_chunk=action_chunk)
     return ShardBatchSource([shard_dir], seed=seed, config=config)

@@ -197,7 +197,8 @@ def _lead(config: RunConfig, setup: dict[str, Any], channel: CommandChannel, dev
 def _follow(config: RunConfig, channel: CommandChannel, device: str) -> None:
     from learner.data import open_training_source
 
-    source = open_training_source(config.env, Path(config.data.shards), config.run.seed, config.data)
+    source = open_training_source(config.env, Path(config.data.shards), config.run.seed, config.data,
+                                  config.policy.action_chunk)
     try:
         trainer = DataParallelTrainer(config.trainer, config.policy, source, device, config.run.seed,
                                       fit_state=False).join(channel)

@@ -104,7 +104,7 @@ class Run:
         self._to_numpy = state_dict_to_numpy
         device = device or torch_device(config.run.device)
         self.source = source if source is not None else open_training_source(
-            config.env, Path(config.data.shards), config.run.seed, config.data)
+            config.env, Path(config.data.shards), config.run.seed, config.data, config.policy.action_chunk)
         latest = self.files.latest if resume and self.files.latest.is_file() else None
         self.trainer = (trainer_factory or new_or_resumed_trainer)(config, self.source, device, latest)
         self.trainer.metadata = {"env": to_dict(config.env)}

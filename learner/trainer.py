@@ -169,6 +169,9 @@ class Trainer:
             raise ValueError(f"policy.qvel = {policy_config.qvel!r} needs shards that say which state "
                              "dimensions are qvel (shard schema 2): reconvert the demos, or set "
                              "policy.qvel=keep")
+        if source.action_chunk != policy_config.action_chunk:
+            raise ValueError(f"policy.action_chunk = {policy_config.action_chunk} but the batches hold "
+                             f"chunks of {source.action_chunk} actions")
         self.amp = bf16_is_fast(self.device) if config.amp == "auto" else bool(config.amp)
         seed_everything(seed)
         self.policy = build_policy(policy_config, source.state_dim, source.action_low, source.action_high)

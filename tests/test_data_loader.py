@@ -195,6 +195,38 @@ def test_trainer_trains_on_shards(dataset_dir: Path) -> None:
     assert stats.step == 3 and np.isfinite(stats.train_loss) and np.isfinite(stats.validation_loss)
 
 
+def demo_action(episode_id: int, step: int) -> np.ndarray:
+    """The stored action of (episode, step), the episode's last one past its end."""
+    _, action, _ = episode_columns(episode_id, EPISODE_LENGTHS[episode_id])
+    return action[min(step, EPISODE_LENGTHS[episode_id] - 1)]
+
+
+def test_action_chunks_hold_the_next_actions_of_the_same_episode(dataset_dir: Path) -> None:
+    chunk = 5
+    with make_source(dataset_dir, action_chunk=chunk) as source:
+        assert source.action_chunk == chunk
+        batches = [source.train_batch(BATCH, step, include_ids=True) for step in range(12)]
+        batches += list(source.validation_batches(7, include_ids=True))
+    ends_seen = 0
+    for batch in batches:
+        assert batch["action"].shape == (len(batch["state"]), chunk, ACTION_DIM)
+        for row, (episode_id, step) in enumerate(zip(batch["episode_id"], batch["step_index"], strict=True)):
+            expected = [demo_action(int(episode_id), int(step) + offset) for offset in range(chunk)]
+            np.testing.assert_array_equal(batch["action"][row], np.stack(expected))
+            ends_seen += int(step) + chunk > EPISODE_LENGTHS[int(episode_id)]
+    assert ends_seen > 0  # some chunks ran past their episode's end and repeat its last action
+
+
+def test_a_trainer_refuses_batches_of_another_chunk(dataset_dir: Path) -> None:
+    config = TrainerConfig(batch_size=BATCH, updates_per_round=2, validation_batch_size=16)
+    with make_source(dataset_dir, action_chunk=3) as source:
+        with pytest.raises(ValueError, match="action_chunk = 1 but the batches hold chunks of 3"):
+            Trainer(config, PolicyConfig(backbone="pointnet"), source)
+        trainer = Trainer(config, PolicyConfig(backbone="pointnet", action_chunk=3), source)
+        stats = trainer.train_round()
+    assert stats.step == 2 and np.isfinite(stats.train_loss) and np.isfinite(stats.validation_loss)
+
+
 GOAL_POINTS = 3
 LAYOUTS = {"state_layout": (("qpos", 2), ("qvel", 2), ("goal_pos", 1)),
            "action_layout": (("arm", 3), ("gripper", 1))}

@@ -157,3 +157,55 @@ def test_pool_grows_while_the_cluster_has_room(ray_cluster):
         assert summary.episodes == 2
     finally:
         evaluator.close()
+
+
+class _ActionLog:
+    """The env as an episode sees it, with every observation it returns and every action it takes."""
+
+    def __init__(self, env):
+        self.env, self.observations, self.actions = env, [], []
+
+    def reset(self, **kwargs):
+        observation, info = self.env.reset(**kwargs)
+        self.observations.append(observation)
+        return observation, info
+
+    def step(self, action):
+        self.actions.append(action.copy())
+        observation, *rest = self.env.step(action)
+        self.observations.append(observation)
+        return observation, *rest
+
+    def close(self):
+        self.env.close()
+
+
+def test_an_env_worker_acts_with_a_fresh_temporal_ensemble_each_episode():
+    """A chunking policy in a real PickCube-v0 env worker: its first action is the first of its first
+    chunk, later ones are ensembles (not the single-observation action), and an episode replayed on the
+    same seed acts the same (no chunk carries over from the episode before)."""
+    import numpy as np
+    import torch
+
+    from actors.env_actor import EvalWorker
+
+    torch.manual_seed(0)
+    config = PolicyConfig(backbone="pointnet", action_chunk=4, chunk_ensemble_m=0.0)
+    policy = build_policy(config, PICKCUBE_STATE_DIM, [-1.0] * 8, [1.0] * 8)
+    with torch.no_grad():
+        policy.head.mlp[-1].weight.mul_(100.0)  # actions far enough from 0 to tell the chunk entries apart
+    spec = PolicySpec.of(config, PICKCUBE_STATE_DIM, [-1.0] * 8, [1.0] * 8)
+    worker = EvalWorker(ENV_CONFIG, spec, max_episode_steps=6)
+    assert worker.start()[1] is None
+    log = worker.env = _ActionLog(worker.env)
+    try:
+        weights = [state_dict_to_numpy(policy.state_dict())]
+        first = worker.run_episode(0, weights, seed=5)
+        second = worker.run_episode(0, weights, seed=5)
+    finally:
+        worker.close()
+    assert first["steps"] == second["steps"] == 6 and first["episode_return"] == second["episode_return"]
+    np.testing.assert_array_equal(np.stack(log.actions[:6]), np.stack(log.actions[6:]))
+    alone = [policy.act_on(observation) for observation in log.observations[:6]]
+    np.testing.assert_allclose(log.actions[0], alone[0], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(log.actions[3], alone[3], atol=1e-3)

@@ -213,3 +213,57 @@ def test_policy_mean_is_deterministic_and_act_builds_no_graph():
     assert not first.requires_grad
     torch.testing.assert_close(policy.act(batch), first, rtol=0, atol=0)
     torch.testing.assert_close(policy(batch).detach(), first, rtol=0, atol=0)
+
+
+def test_a_chunking_head_predicts_its_chunk_and_acts_on_the_first():
+    config = PolicyConfig(backbone="pointnet", action_chunk=4)
+    policy = build_policy(config, STATE_DIM, ACTION_LOW, ACTION_HIGH)
+    batch = make_batch(3, 32)
+    chunk = policy(batch)
+    assert chunk.shape == (3, 4, 3)
+    low, high = torch.from_numpy(ACTION_LOW), torch.from_numpy(ACTION_HIGH)
+    assert bool((chunk >= low).all() and (chunk <= high).all())
+    torch.testing.assert_close(policy.act(batch), chunk[:, 0])
+    single = build_policy(PolicyConfig(backbone="pointnet"), STATE_DIM, ACTION_LOW, ACTION_HIGH)
+    assert single.episode_actor() == single.act_on
+
+
+class _ScriptedChunks(torch.nn.Module):
+    """A chunking policy whose chunk at its t-th call is [t*10 + 0, t*10 + 1, ...] in every dimension."""
+
+    def __init__(self, chunk: int, m: float):
+        super().__init__()
+        self.head = type("Head", (), {"chunk": chunk})()
+        self.chunk_ensemble_m = m
+        self.calls = 0
+
+    def forward(self, batch):
+        values = self.calls * 10.0 + torch.arange(self.head.chunk, dtype=torch.float32)
+        self.calls += 1
+        return values[None, :, None].expand(1, self.head.chunk, 2)
+
+
+@pytest.mark.parametrize("m", [0.0, 0.5])
+def test_temporal_ensemble_averages_every_prediction_made_for_the_step(m):
+    """Step t averages entry t - s of the chunk predicted at step s, for the last `chunk` steps s,
+    weighted exp(-m * i) with i = 0 for the oldest; a new episode starts with no history."""
+    from common.policy import TemporalEnsemble
+
+    chunk = 3
+    ensemble = TemporalEnsemble(_ScriptedChunks(chunk, m))
+    observation = {"xyz": np.zeros((4, 3), np.float32)}
+    for step in range(6):
+        action = ensemble(observation)
+        made_at = list(range(max(0, step - chunk + 1), step + 1))  # oldest first
+        predictions = np.array([s * 10.0 + (step - s) for s in made_at])
+        weights = np.exp(-m * np.arange(len(made_at)))
+        np.testing.assert_allclose(action, np.full(2, weights @ predictions / weights.sum()), rtol=1e-6)
+    fresh = TemporalEnsemble(_ScriptedChunks(chunk, m))
+    np.testing.assert_allclose(fresh(observation), [0.0, 0.0])
+
+
+def test_action_chunk_options_are_checked():
+    with pytest.raises(ValueError, match="action_chunk must be at least 1"):
+        PolicyConfig(action_chunk=0)
+    with pytest.raises(ValueError, match="chunk_ensemble_m must be >= 0"):
+        PolicyConfig(chunk_ensemble_m=-1.0)

@@ -28,6 +28,9 @@ Validation takes the first ``points`` of each stored cloud (already a random sub
 with ``resample_points`` off, so does training: each transition then has one fixed subset, as shards
 stored at ``points`` would give (the ablation of per-batch resampling).
 
+Action chunks. With ``action_chunk`` k above 1 every sample's ``action`` holds its own demo action and
+the next k - 1 of its episode (shards never split an episode), for a policy that predicts a chunk.
+
 The train/validation split is by episode: ``round(val_fraction * episodes)`` episodes (at least one
 when val_fraction > 0, never all) with the smallest hash of (split_seed, source, episode id) are held
 out, so the split does not move when the learner's seed changes.
@@ -73,8 +76,13 @@ class LoaderConfig:
     xyz_jitter: float = 0.0  # m, std of Gaussian noise on the training clouds' scene points
     # Draw a fresh subset of the stored points for every training sample; off: always the first ``points``.
     resample_points: bool = True
+    # Demo actions per sample (the policy's action_chunk): above 1, ``action`` is (B, action_chunk, A),
+    # the transition's action and the next ones of its episode, the episode's last repeated past its end.
+    action_chunk: int = 1
 
     def __post_init__(self) -> None:
+        if self.action_chunk < 1:
+            raise ValueError(f"action_chunk must be at least 1, got {self.action_chunk}")
         if self.points is not None and self.points < 1:
             raise ValueError(f"points must be at least 1, got {self.points}")
         if not 0.0 <= self.xyz_jitter < 0.1:
@@ -290,6 +298,7 @@ class ShardBatchSource:
         self.action_dim = meta.action_dim
         self.action_low = np.asarray(meta.action_low, dtype=np.float32)
         self.action_high = np.asarray(meta.action_high, dtype=np.float32)
+        self.action_chunk = self.config.action_chunk
         try:
             self.point_sampler = PointSampler.for_dataset(meta, self.config.points, self.config.goal_points,
                                                           self.config.xyz_jitter, seed,
@@ -403,13 +412,14 @@ class ShardBatchSource:
                 if (dataset.meta.source, b.episode_id) in self._validation_keys
             ]
             for block in blocks:
+                episode_id = np.full(block.n_transitions, block.episode_id, dtype=np.int64)
                 carry.append(
                     {
                         "xyz": block.xyz,
                         "rgb": block.rgb,
                         "state": block.state,
-                        "action": block.action,
-                        "episode_id": np.full(block.n_transitions, block.episode_id, dtype=np.int64),
+                        "action": chunk_actions(block.action, episode_id, self.config.action_chunk),
+                        "episode_id": episode_id,
                         "step_index": block.step.astype(np.int64),
                         "dataset_index": np.full(block.n_transitions, ref.dataset_index, dtype=np.int64),
                     }
@@ -534,7 +544,24 @@ class ShardBatchSource:
         arrays = {key: np.concatenate([getattr(b, key) for b in blocks]) for key in _BATCH_KEYS}
         episode_id = np.concatenate([np.full(b.n_transitions, b.episode_id, dtype=np.int64) for b in blocks])
         step_index = np.concatenate([b.step for b in blocks]).astype(np.int64)
+        arrays["action"] = chunk_actions(arrays["action"], episode_id, self.config.action_chunk)
         return _ResidentShard(arrays, episode_id, step_index, ref.dataset_index)
+
+
+def chunk_actions(action: np.ndarray, episode_id: np.ndarray, chunk: int) -> np.ndarray:
+    """(n, A) actions of whole episodes stored one after another -> (n, chunk, A): each row's action and
+    the next ``chunk - 1`` of its episode, the episode's last action repeated past its end (the expert
+    holds still there). ``chunk`` 1 returns the actions unchanged."""
+    if chunk == 1:
+        return action
+    rows = np.arange(len(action))
+    chunked = np.empty((len(action), chunk, action.shape[1]), dtype=action.dtype)
+    current = rows
+    for offset in range(chunk):
+        ahead = np.minimum(rows + offset, len(action) - 1)
+        current = np.where(episode_id[ahead] == episode_id, ahead, current)
+        chunked[:, offset] = action[current]
+    return chunked
 
 
 def _assemble(window: _ActiveWindow, batch_size: int, step: int, sampler: PointSampler

@@ -19,7 +19,8 @@ _SPLIT_STREAM, _TRAIN_STREAM = 0, 1
 
 @runtime_checkable
 class BatchSource(Protocol):
-    """Batches of float32 arrays: xyz (B, N, 3), rgb (B, N, 3), state (B, S), action (B, A)."""
+    """Batches of float32 arrays: xyz (B, N, 3), rgb (B, N, 3), state (B, S), action (B, A), or
+    (B, action_chunk, A) with a chunk of each sample's next demo actions."""
 
     state_dim: int
     action_dim: int
@@ -27,6 +28,7 @@ class BatchSource(Protocol):
     action_high: np.ndarray
     qvel_dims: tuple[int, ...]  # state dimensions holding qvel; () where unknown
     gripper_dims: tuple[int, ...]  # action dimensions of the gripper; () where there is none or unknown
+    action_chunk: int  # demo actions per sample
 
     def state_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-dimension mean and std of the state over the training split."""
@@ -79,6 +81,7 @@ class InMemoryBatchSource:
         self.action_high = unit if action_high is None else np.asarray(action_high, dtype=np.float32)
         self.qvel_dims = tuple(qvel_dims)
         self.gripper_dims = tuple(gripper_dims)
+        self.action_chunk = 1
 
         episodes = np.unique(episode_ids)
         n_val = round(val_fraction * len(episodes))

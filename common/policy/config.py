@@ -65,8 +65,18 @@ class PolicyConfig:
     # name the qvel dimensions; the run config's default is set in learner.config.
     qvel: Literal["keep", "drop", "dropout"] = "keep"
     qvel_dropout: float = 0.5
+    # Actions predicted per observation (ACT's action chunking): the head predicts the demo's next
+    # action_chunk actions, and at evaluation each step's action is the temporal ensemble of every chunk
+    # that covers it, weighted exp(-chunk_ensemble_m * i) with i = 0 for the oldest. 1: one action per
+    # observation, the paper's and the baseline's policy.
+    action_chunk: int = 1
+    chunk_ensemble_m: float = 0.01
 
     def __post_init__(self) -> None:
+        if self.action_chunk < 1:
+            raise ValueError(f"action_chunk must be at least 1, got {self.action_chunk}")
+        if not self.chunk_ensemble_m >= 0:
+            raise ValueError(f"chunk_ensemble_m must be >= 0, got {self.chunk_ensemble_m}")
         if not self.head_hidden or min(self.head_hidden) < 1:
             raise ValueError(f"head_hidden must list positive widths, got {self.head_hidden}")
         if not 0.0 <= self.qvel_dropout <= 1.0:

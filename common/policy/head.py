@@ -18,7 +18,8 @@ OUTPUT_INIT_SCALE = 0.01
 
 
 class TanhMeanHead(nn.Module):
-    """features (B, in_dim) -> action mean (B, A) inside [action_low, action_high]."""
+    """features (B, in_dim) -> action mean (B, A) inside [action_low, action_high]; with ``chunk`` above
+    1, the means of that many consecutive actions, (B, chunk, A)."""
 
     def __init__(
         self,
@@ -26,6 +27,7 @@ class TanhMeanHead(nn.Module):
         action_low: Sequence[float] | np.ndarray,
         action_high: Sequence[float] | np.ndarray,
         hidden: Sequence[int] = (256, 256),
+        chunk: int = 1,
     ) -> None:
         super().__init__()
         low = torch.as_tensor(np.asarray(action_low, dtype=np.float32))
@@ -36,7 +38,8 @@ class TanhMeanHead(nn.Module):
         layers: list[nn.Module] = []
         for a, b in zip(widths[:-1], widths[1:], strict=True):
             layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
-        output = nn.Linear(widths[-1], low.numel())
+        self.chunk = chunk
+        output = nn.Linear(widths[-1], low.numel() * chunk)
         with torch.no_grad():
             output.weight.mul_(OUTPUT_INIT_SCALE)
             output.bias.zero_()
@@ -50,6 +53,8 @@ class TanhMeanHead(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         squashed = torch.tanh(self.mlp(features))
+        if self.chunk > 1:
+            squashed = squashed.unflatten(-1, (self.chunk, self.action_dim))
         mean = squashed * (self.action_high - self.action_low) / 2 + (self.action_high + self.action_low) / 2
         # tanh saturates to exactly +-1, but the affine map can round one ulp past a bound.
         return torch.clamp(mean, self.action_low, self.action_high)

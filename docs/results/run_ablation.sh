@@ -13,7 +13,7 @@ EPISODES=${EPISODES:-50}
 
 declare -A METHOD=(
   [I_full]=I [I_raw_state]=I [I_qvel_keep]=I [I_qvel_dropout]=I [I_goal_in_state]=I [I_gripper_0.3]=I
-  [I_fixed_points]=I [I_baseline]=I
+  [I_fixed_points]=I [I_baseline]=I [I_chunk]=I
   [III_full]=III [III_bias_none]=III [III_bias_strong]=III [III_ema]=III [III_chunk]=III
 )
 declare -A SETTINGS=(
@@ -25,13 +25,14 @@ declare -A SETTINGS=(
   [I_gripper_0.3]="trainer.gripper_loss_weight=0.3"
   [I_fixed_points]="data.resample_points=false"
   [I_baseline]="policy.state_standardize=false policy.qvel=keep env.goal_points=0"
+  [I_chunk]="policy.action_chunk=10"
   [III_full]=""
   [III_bias_none]="policy.gp2e.position_bias=none"
   [III_bias_strong]="policy.gp2e.position_bias_init_std=0.3 policy.gp2e.position_bias_lr_scale=10"
   [III_ema]="trainer.ema_decay=0.999"
   [III_chunk]="policy.action_chunk=10"
 )
-ROWS=("${@:-I_full I_raw_state I_qvel_keep I_qvel_dropout I_goal_in_state I_gripper_0.3 I_fixed_points I_baseline III_full III_bias_none III_bias_strong III_ema III_chunk}")
+ROWS=("${@:-I_full I_raw_state I_qvel_keep I_qvel_dropout I_goal_in_state I_gripper_0.3 I_fixed_points I_baseline I_chunk III_full III_bias_none III_bias_strong III_ema III_chunk}")
 ROWS=(${ROWS[*]})
 
 for row in "${ROWS[@]}"; do

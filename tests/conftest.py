@@ -12,14 +12,14 @@ def pytest_xdist_make_scheduler(config, log):
     """Two pytest workers (``-n 2`` in pyproject.toml): the files in ALONGSIDE_FILES run on one, every
     other test runs on the other in its usual order, one at a time as before.
 
-    Those files hold the soft-body tasks through learner.main (a Hang-v0 expert demo and its conversion,
-    about 24 minutes on a busy machine; an Excavate-v0 demo of 156 steps recorded into shards, which added
-    about 16 minutes to CI), the data-parallel runs (three short learner runs, each on a Ray of its own) and
-    the CUDA build check (about 1.5 minutes): beside the rest they do not add their length to the suite's,
-    and the rest keeps its one-test-at-a-time load on its Ray cluster. The Fill-v0 expert test (a
-    single-core simulation of about 10 minutes) ran on this side too until the Excavate-v0 test came: CI
-    then took 2,608 s against 1,614 s before, so the alongside side had become the longer one by about the
-    Excavate test's length, and Fill-v0 moved to the other side to even them out.
+    Those files hold the soft-body tasks through learner.main (an expert demo per task recorded into
+    shards: Hang-v0 160 steps, Excavate-v0 156, Pour-v0 230, at 2.5-7 s a step), the data-parallel runs
+    (three short learner runs, each on a Ray of its own) and the CUDA build check (about 1.5 minutes):
+    beside the rest they do not add their length to the suite's, and the rest keeps its
+    one-test-at-a-time load on its Ray cluster. The Fill-v0 expert test (a single-core simulation of
+    about 10 minutes) runs on the other side to even the two out. The Hang-v0 test generated its demo and
+    then converted it, two simulations, until the Pour-v0 test came: recording it instead pays for most
+    of Pour's one simulation.
     (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer rename.)
     """
     from xdist.scheduler import LoadScopeScheduling

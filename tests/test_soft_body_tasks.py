@@ -1,17 +1,14 @@
-"""Each soft-body task with an expert, through ``learner.main`` as a user runs it, on the CPU path: one
-scripted demo generated and converted, a few training steps, one evaluation episode.
+"""Each soft-body task with an expert, through the service on the CPU path: one scripted demo recorded
+into shards (a success, no clipped step), a few training steps through ``learner.main`` as a user runs
+it, one evaluation episode.
 
-The demo's seed (``data.generate_seed``) is one the expert succeeds on: the test is about the task's
-path through the service, the expert's success rate is measured in docs/experts.md.
-
-The Hang-v0 demo is about 200 simulator steps of about 2.5 s each here, and its conversion replays them
-all again, so these tests run on the second pytest worker, beside the rest of the suite
-(``ALONGSIDE_FILES`` in conftest.py).
-
-Excavate-v0's demo and its conversion would be about 20 minutes of simulation, past CI's budget, so its
-demo is recorded straight into shards (``actors.record``: one simulation, the transitions of generate +
-convert, as ``tests/test_record.py`` checks) and ``learner.main`` trains and evaluates from them; the
-conversion of its demos is measured in docs/experts.md. Its plan is also checked without physics.
+The demos are recorded by ``actors.record``: one simulation gives the transitions of ``actors.generate``
++ ``actors.convert``, as ``tests/test_record.py`` checks, where the two would simulate every step twice.
+A soft-body step costs 2.5-7 s here (Hang-v0 to Pour-v0), so even one simulation of the shortest measured
+demo per task is 10-25 minutes; these tests run on the second pytest worker, beside the rest of the suite
+(``ALONGSIDE_FILES`` in conftest.py). The conversion of each task's generated demos is measured in
+docs/experts.md and docs/results.md; the Fill-v0 demo's generation and conversion are tested in
+``tests/test_fill_expert.py``. The plans of Excavate-v0 and Pour-v0 are also checked without physics.
 """
 
 from __future__ import annotations
@@ -32,56 +29,37 @@ from common.run_files import RunFiles
 SMALL_SOFT_BODY_RUN = [
     "--set", "run.torch_threads=1", "--set", "run.max_steps=20", "--set", "trainer.updates_per_round=10",
     "--set", "trainer.batch_size=8", "--set", "trainer.validation_batch_size=8",
-    "--set", "controller.stage_one_max_steps=20", "--set", "data.generate_episodes=1",
+    "--set", "controller.stage_one_max_steps=20", "--set", "data.generate_episodes=0",
     "--set", "eval.episodes=1", "--set", "eval.eval_every=2", "--set", "eval.max_episode_steps=3",
     "--set", "eval.num_actors=1", "--set", "env.sim_device=cpu", "--set", "env.n_points=256",
     "--set", "metrics.enabled=false",
 ]
 
 
-# A seed each expert succeeds on (an unseen seed of the measurement in docs/experts.md).
-DEMO_SEEDS = {"Hang-v0": 3000}
+# The shortest successful demo of each expert's measured unseen seeds (docs/experts.md): the test is
+# about the task's path through the service, the expert's success rate is measured there.
+SHORTEST_DEMO_SEEDS = {"Hang-v0": 3005, "Excavate-v0": 7003, "Pour-v0": 8005}  # 160, 156, 230 steps
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", sorted(DEMO_SEEDS))
-def test_a_soft_body_task_trains_from_its_own_expert_demo(task, tmp_path):
-    """Expert demo (a success) -> exact conversion -> GP2E training -> one evaluation episode."""
-    run_dir = tmp_path / "run"
-    result = learner("--run-dir", str(run_dir), "--set", f"env.task={task}",
-                     "--set", f"data.shards={tmp_path / 'shards'}",
-                     "--set", f"data.demos={tmp_path / 'demos' / 'trajectory.h5'}",
-                     "--set", f"data.generate_seed={DEMO_SEEDS[task]}", *SMALL_SOFT_BODY_RUN, timeout=3600)
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "expert success 1/1" in result.stdout
-    generation = json.loads((tmp_path / "demos" / "generation.json").read_text())
-    assert [(episode["seed"], episode["success"]) for episode in generation["episodes"]] == [
-        (DEMO_SEEDS[task], True)], generation
-    converted = re.search(r"converted (\d+) episodes .* excluded (\d+), .* clipped steps (\d+);",
-                          result.stdout)
-    assert converted and converted.groups() == ("1", "0", "0"), result.stdout[-3000:]
-    manifest = json.loads((tmp_path / "shards" / "manifest.json").read_text())
-    assert manifest["meta"]["task"] == task and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
-    _assert_trained_and_evaluated(run_dir, task)
-
-
-@pytest.mark.slow
-def test_excavate_trains_from_a_recorded_expert_demo(tmp_path):
-    """Excavate-v0: an expert demo recorded into shards (a success, no clipped step) -> GP2E training
-    through learner.main -> one evaluation episode."""
+@pytest.mark.parametrize("task", sorted(SHORTEST_DEMO_SEEDS))
+def test_a_soft_body_task_trains_from_a_recorded_expert_demo(task, tmp_path):
+    """Expert demo recorded into shards (a success, no clipped step) -> GP2E training through
+    learner.main -> one evaluation episode."""
     shards, run_dir = tmp_path / "shards", tmp_path / "run"
-    seed = 7003  # the shortest demo (156 steps) of the measured seeds 7000-7009
     recorded = subprocess.run(
-        [sys.executable, "-m", "actors.record", "--task", "Excavate-v0", "--episodes", "1", "--seed",
-         str(seed), "--out", str(shards), "--workers", "1", "--n-points", "256", "--frame", "ee",
-         "--sim-device", "cpu"], cwd=REPO, capture_output=True, text=True, timeout=3600)
+        [sys.executable, "-m", "actors.record", "--task", task, "--episodes", "1", "--seed",
+         str(SHORTEST_DEMO_SEEDS[task]), "--out", str(shards), "--workers", "1", "--n-points", "256",
+         "--frame", "ee", "--sim-device", "cpu"], cwd=REPO, capture_output=True, text=True, timeout=3600)
     assert recorded.returncode == 0, recorded.stderr[-3000:]
     kept = re.search(r"recorded (\d+) episodes .* excluded (\d+), .* clipped steps (\d+);", recorded.stdout)
     assert kept and kept.groups() == ("1", "0", "0"), recorded.stdout[-3000:]
-    result = learner("--run-dir", str(run_dir), "--set", "env.task=Excavate-v0", *SMALL_SOFT_BODY_RUN,
-                     "--set", f"data.shards={shards}", "--set", "data.generate_episodes=0", timeout=3600)
+    manifest = json.loads((shards / "manifest.json").read_text())
+    assert manifest["meta"]["task"] == task and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
+    result = learner("--run-dir", str(run_dir), "--set", f"env.task={task}", "--set", f"data.shards={shards}",
+                     *SMALL_SOFT_BODY_RUN, timeout=3600)
     assert result.returncode == 0, result.stderr[-3000:]
-    _assert_trained_and_evaluated(run_dir, "Excavate-v0")
+    _assert_trained_and_evaluated(run_dir, task)
 
 
 def _assert_trained_and_evaluated(run_dir, task: str) -> None:

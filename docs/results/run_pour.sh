@@ -3,7 +3,8 @@
 # 8000-8009 in three generate runs, 8 successful), merged into one demo file by ManiSkill2's own
 # merge_trajectory, converted with 2,400 points stored (the learner draws 1,200 per batch), GP2E
 # (Method III) for 3,000 steps, 4 evaluation episodes.
-# Usage: bash docs/results/run_pour.sh   (reruns skip what is finished; the conversion resumes itself)
+# Usage: bash docs/results/run_pour.sh   (reruns skip what is finished; the conversion resumes only from
+# written shards, and all of Pour's transitions fit in one, so let it run to its end: docs/experts.md)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source docs/results/lib.sh

@@ -29,7 +29,7 @@ __all__ = ["GP2E", "GP2EConfig", "Policy", "PointNet", "PolicyConfig", "StateEnc
 
 class Policy(nn.Module):
     def __init__(self, backbone: PointNet | GP2E, state_encoder: StateEncoder, head: TanhMeanHead,
-                 chunk_ensemble_m: float = 0.0) -> None:
+                 chunk_ensemble_m: float) -> None:
         super().__init__()
         self.backbone = backbone
         self.state_encoder = state_encoder

@@ -224,6 +224,23 @@ def test_crash_mid_manifest_write_keeps_old_manifest_and_adopts_shard(tmp_path: 
     assert not list(root.glob(".*.tmp"))
 
 
+def test_a_shard_closes_at_its_byte_bound_so_big_episodes_resume_one_by_one(tmp_path: Path) -> None:
+    """Soft-body clouds make an episode megabytes: the byte bound closes a shard after each such episode
+    long before the transition bound, so an interrupted conversion keeps every finished episode."""
+    root = tmp_path / "ds"
+    episode_bytes = make_episode(0, EPISODE_LENGTHS[0])[0]["xyz"].nbytes
+    writer = DatasetWriter(root, make_meta(), transitions_per_shard=10_000, bytes_per_shard=episode_bytes)
+    for episode_id in (0, 1, 2):
+        writer.add_episode(episode_id, *make_episode(episode_id, EPISODE_LENGTHS[episode_id]))
+    del writer  # the process dies here, before close()
+    resumed = DatasetWriter(root, make_meta(), transitions_per_shard=10_000, bytes_per_shard=episode_bytes)
+    assert resumed.finished_episode_ids() == {0, 1, 2}
+    assert [shard.episodes for shard in open_dataset(root, allow_incomplete=True).shards] == [
+        ((0, 12),), ((1, 9),), ((2, 15),)]
+    with pytest.raises(ValueError, match="must be positive"):
+        DatasetWriter(tmp_path / "other", make_meta(), bytes_per_shard=0)
+
+
 def test_resumed_conversion_skips_finished_and_matches_clean_run(tmp_path: Path) -> None:
     clean = tmp_path / "clean"
     with DatasetWriter(clean, make_meta(), transitions_per_shard=25) as writer:

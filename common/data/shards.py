@@ -203,6 +203,12 @@ class EpisodeBlock:
     def n_transitions(self) -> int:
         return int(self.action.shape[0])
 
+    @property
+    def n_bytes(self) -> int:
+        """Bytes of its arrays as stored, before compression."""
+        columns = (self.xyz, self.rgb, self.state, self.action, self.step, self.done, self.success)
+        return sum(column.nbytes for column in columns)
+
 
 def stack_observations(observations: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Stack per-step processed observations ({xyz, rgb, state}) into the column arrays add_episode takes."""
@@ -447,7 +453,14 @@ def _check_episode_arrays(
 
 
 class DatasetWriter:
-    """Writes episodes into shards of about ``transitions_per_shard`` and keeps the manifest current.
+    """Writes episodes into shards and keeps the manifest current.
+
+    A shard closes after the episode that brings it to ``transitions_per_shard`` transitions or to
+    ``bytes_per_shard`` bytes of arrays (before compression), whichever comes first. The byte bound is
+    what keeps a slow conversion resumable: at the soft-body tasks' 1,200-2,400 points (29-58 kB a
+    transition as float32) their shards close every episode or two, where a Pour-v0 run's few thousand
+    transitions, an hour of simulation, would otherwise all wait in memory for one shard. At the
+    canary's 256 points a shard holds about 1,300 transitions.
 
     Resumable: opening an existing folder with the same meta continues it; ``finished_episode_ids``
     says what a rerun can skip. Only episodes in completed (renamed) shards count: episodes still
@@ -462,13 +475,18 @@ class DatasetWriter:
         meta: DatasetMeta,
         *,
         transitions_per_shard: int = 4096,
+        bytes_per_shard: int = 8 * 2**20,
         compression_level: int = 9,
     ):
-        if transitions_per_shard <= 0:
-            raise ValueError(f"transitions_per_shard must be positive, got {transitions_per_shard}")
+        if transitions_per_shard <= 0 or bytes_per_shard <= 0:
+            raise ValueError(
+                f"transitions_per_shard and bytes_per_shard must be positive, got {transitions_per_shard} "
+                f"and {bytes_per_shard}"
+            )
         self.out_dir = Path(out_dir)
         self.meta = meta
         self.transitions_per_shard = transitions_per_shard
+        self.bytes_per_shard = bytes_per_shard
         self.compression_level = compression_level
         self.out_dir.mkdir(parents=True, exist_ok=True)
         sweep_temp_files(self.out_dir)
@@ -476,6 +494,7 @@ class DatasetWriter:
         self._excluded: dict[int, str] = {}
         self._pending: list[EpisodeBlock] = []
         self._pending_transitions = 0
+        self._pending_bytes = 0
         self._load_existing()
 
     def _load_existing(self) -> None:
@@ -533,7 +552,9 @@ class DatasetWriter:
         block = _check_episode_arrays(self.meta, episode_id, obs, actions, success, done)
         self._pending.append(block)
         self._pending_transitions += block.n_transitions
-        if self._pending_transitions >= self.transitions_per_shard:
+        self._pending_bytes += block.n_bytes
+        full = self._pending_transitions >= self.transitions_per_shard
+        if full or self._pending_bytes >= self.bytes_per_shard:
             self.flush()
 
     def exclude_episode(self, episode_id: int, reason: str) -> None:
@@ -553,6 +574,7 @@ class DatasetWriter:
         self._shards.append(_shard_info(path.name, data, header, self._pending))
         self._pending = []
         self._pending_transitions = 0
+        self._pending_bytes = 0
         self._write_manifest(complete=False)
 
     def close(self) -> Path:

@@ -5,28 +5,52 @@ import os
 
 import pytest
 
-ALONGSIDE_FILES = ("tests/test_data_parallel.py", "tests/test_soft_body_tasks.py", "tests/test_gpu_path.py")
+RECORDED_DEMO_TEST = "tests/test_soft_body_tasks.py::test_a_soft_body_task_trains_from_a_recorded_expert_demo"
+# Work units that may run beside the in-order tests, longest first (minutes in CI on 2 cores): the
+# soft-body tasks through learner.main (an expert demo recorded into shards at 2.5-7 s a step: Pour-v0
+# 230 steps, Excavate-v0 156, Hang-v0 160), the data-parallel runs (three short learner runs, each on a
+# Ray of its own), the rest of the soft-body file (IK plans, no physics) and the CUDA build check
+# (about 1.5 minutes). A node id belongs to the first unit it starts with.
+ALONGSIDE_UNITS = (
+    f"{RECORDED_DEMO_TEST}[Pour-v0]", f"{RECORDED_DEMO_TEST}[Excavate-v0]", f"{RECORDED_DEMO_TEST}[Hang-v0]",
+    "tests/test_data_parallel.py", "tests/test_soft_body_tasks.py", "tests/test_gpu_path.py",
+)
+IN_ORDER = "in-order"
 
 
 def pytest_xdist_make_scheduler(config, log):
-    """Two pytest workers (``-n 2`` in pyproject.toml): the files in ALONGSIDE_FILES run on one, every
-    other test runs on the other in its usual order, one at a time as before.
+    """Two pytest workers (``-n 2`` in pyproject.toml): every test outside ALONGSIDE_UNITS runs in its
+    usual order on the first, one at a time on its Ray cluster as before; the second takes the
+    alongside units longest first, and the first takes whatever units are left once its own tests are
+    done.
 
-    Those files hold the soft-body tasks through learner.main (an expert demo per task recorded into
-    shards: Hang-v0 160 steps, Excavate-v0 156, Pour-v0 230, at 2.5-7 s a step), the data-parallel runs
-    (three short learner runs, each on a Ray of its own) and the CUDA build check (about 1.5 minutes):
-    beside the rest they do not add their length to the suite's, and the rest keeps its
-    one-test-at-a-time load on its Ray cluster. The Fill-v0 expert test (a single-core simulation of
-    about 10 minutes) runs on the other side to even the two out. The Hang-v0 test generated its demo and
-    then converted it, two simulations, until the Pour-v0 test came: recording it instead pays for most
-    of Pour's one simulation.
+    The units are one test each, or one file, and a worker holds at most one test queued behind the
+    one it runs (xdist's own scope scheduling queues up to three), so the side that finishes early
+    still finds work: with one fixed side for the soft-body tasks, the Pour-v0 test made that side
+    the suite's long pole (CI 2,951 s, against 1,868 s before it came). Long units first, short ones
+    last, so the two sides end close together.
     (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer rename.)
     """
     from xdist.scheduler import LoadScopeScheduling
 
     class AlongsideScheduling(LoadScopeScheduling):
         def _split_scope(self, nodeid: str) -> str:
-            return "alongside" if nodeid.split("::")[0] in ALONGSIDE_FILES else "in-order"
+            return next((unit for unit in ALONGSIDE_UNITS if nodeid.startswith(unit)), IN_ORDER)
+
+        def _assign_work_unit(self, node) -> None:
+            """The in-order unit goes first (to the first worker), then the alongside units longest
+            first, whatever order collection put them in."""
+            rank = {unit: i for i, unit in enumerate((IN_ORDER, *ALONGSIDE_UNITS))}
+            self.workqueue.move_to_end(min(self.workqueue, key=rank.__getitem__), last=False)
+            super()._assign_work_unit(node)
+
+        def _reschedule(self, node) -> None:
+            if node.shutting_down:
+                return
+            if not self.workqueue:
+                node.shutdown()
+            elif self._pending_of(self.assigned_work[node]) <= 1:
+                self._assign_work_unit(node)
 
     return AlongsideScheduling(config, log)
 

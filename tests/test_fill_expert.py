@@ -1,7 +1,7 @@
 """A whole Fill-v0 expert episode generated and converted on the real soft-body simulator (CPU path).
 
-About 12 minutes of single-core simulation: this file runs on the second pytest worker, beside the rest
-of the suite (``ALONGSIDE_FILES`` in conftest.py).
+About 12 minutes of single-core simulation. It runs with the in-order tests, which the soft-body tasks
+of ``ALONGSIDE_UNITS`` (conftest.py) run beside.
 """
 
 from __future__ import annotations

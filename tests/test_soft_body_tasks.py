@@ -5,8 +5,8 @@ it, one evaluation episode.
 The demos are recorded by ``actors.record``: one simulation gives the transitions of ``actors.generate``
 + ``actors.convert``, as ``tests/test_record.py`` checks, where the two would simulate every step twice.
 A soft-body step costs 2.5-7 s here (Hang-v0 to Pour-v0), so even one simulation of the shortest measured
-demo per task is 10-25 minutes; these tests run on the second pytest worker, beside the rest of the suite
-(``ALONGSIDE_FILES`` in conftest.py). The conversion of each task's generated demos is measured in
+demo per task is 10-25 minutes; these tests run beside the rest of the suite (``ALONGSIDE_UNITS`` in
+conftest.py). The conversion of each task's generated demos is measured in
 docs/experts.md and docs/results.md; the Fill-v0 demo's generation and conversion are tested in
 ``tests/test_fill_expert.py``. The plans of Excavate-v0 and Pour-v0 are also checked without physics.
 """

@@ -16,6 +16,7 @@ ALONGSIDE_UNITS = (
     "tests/test_data_parallel.py", "tests/test_soft_body_tasks.py", "tests/test_gpu_path.py",
 )
 IN_ORDER = "in-order"
+UNIT_RANK = {unit: rank for rank, unit in enumerate((IN_ORDER, *ALONGSIDE_UNITS))}
 
 
 def pytest_xdist_make_scheduler(config, log):
@@ -40,8 +41,7 @@ def pytest_xdist_make_scheduler(config, log):
         def _assign_work_unit(self, node) -> None:
             """The in-order unit goes first (to the first worker), then the alongside units longest
             first, whatever order collection put them in."""
-            rank = {unit: i for i, unit in enumerate((IN_ORDER, *ALONGSIDE_UNITS))}
-            self.workqueue.move_to_end(min(self.workqueue, key=rank.__getitem__), last=False)
+            self.workqueue.move_to_end(min(self.workqueue, key=UNIT_RANK.__getitem__), last=False)
             super()._assign_work_unit(node)
 
         def _reschedule(self, node) -> None:

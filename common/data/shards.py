@@ -205,7 +205,7 @@ class EpisodeBlock:
 
     @property
     def n_bytes(self) -> int:
-        """Bytes of its arrays as stored, before compression."""
+        """Bytes of its arrays as held here (float32 clouds), before float16 storage and compression."""
         columns = (self.xyz, self.rgb, self.state, self.action, self.step, self.done, self.success)
         return sum(column.nbytes for column in columns)
 
@@ -493,8 +493,6 @@ class DatasetWriter:
         self._shards: list[ShardInfo] = []
         self._excluded: dict[int, str] = {}
         self._pending: list[EpisodeBlock] = []
-        self._pending_transitions = 0
-        self._pending_bytes = 0
         self._load_existing()
 
     def _load_existing(self) -> None:
@@ -551,10 +549,8 @@ class DatasetWriter:
         self._check_new(episode_id)
         block = _check_episode_arrays(self.meta, episode_id, obs, actions, success, done)
         self._pending.append(block)
-        self._pending_transitions += block.n_transitions
-        self._pending_bytes += block.n_bytes
-        full = self._pending_transitions >= self.transitions_per_shard
-        if full or self._pending_bytes >= self.bytes_per_shard:
+        full = sum(b.n_transitions for b in self._pending) >= self.transitions_per_shard
+        if full or sum(b.n_bytes for b in self._pending) >= self.bytes_per_shard:
             self.flush()
 
     def exclude_episode(self, episode_id: int, reason: str) -> None:
@@ -573,8 +569,6 @@ class DatasetWriter:
         write_atomically(path, data)
         self._shards.append(_shard_info(path.name, data, header, self._pending))
         self._pending = []
-        self._pending_transitions = 0
-        self._pending_bytes = 0
         self._write_manifest(complete=False)
 
     def close(self) -> Path:

@@ -125,6 +125,11 @@ class ConvertedEpisode:
     goal_points: int = 0  # goal-marker points the cloud actually carries (0 where the task has no goal_pos)
     state_layout: tuple[tuple[str, int], ...] = ()
     action_layout: tuple[tuple[str, int], ...] = ()
+    kept_unsuccessful: bool = False  # actors.record --keep-failed: kept although the expert did not succeed
+
+    @property
+    def kept(self) -> bool:
+        return self.success or self.kept_unsuccessful
 
     @property
     def n_transitions(self) -> int:
@@ -288,11 +293,13 @@ def step_to_joint_target(recorder: StepRecorder, to_target_mode: Callable, sourc
 
 
 def recorded_episode(env, recorder: StepRecorder, episode_id: int, success: bool, reason: str,
-                     n_clipped: int, seconds: float, goal_points: int) -> ConvertedEpisode:
+                     n_clipped: int, seconds: float, goal_points: int,
+                     keep_unsuccessful: bool = False) -> ConvertedEpisode:
     """What a worker sends back for one episode recorded in ``env``; only kept episodes carry clouds."""
     extra = env.last_raw_obs.get("extra", {})
     first_obs = recorder.observations[0] if recorder.observations else recorder.obs
-    keep = success and recorder.observations
+    kept_unsuccessful = keep_unsuccessful and not success and bool(recorder.observations)
+    keep = (success or kept_unsuccessful) and recorder.observations
     obs = {key: np.stack([o[key] for o in recorder.observations]) for key in ("xyz", "rgb", "state")} \
         if keep else {}
     return ConvertedEpisode(
@@ -312,6 +319,7 @@ def recorded_episode(env, recorder: StepRecorder, episode_id: int, success: bool
         goal_points=goal_points if "goal_pos" in extra else 0,
         state_layout=tuple(env.state_layout()),
         action_layout=tuple(env.action_layout()),
+        kept_unsuccessful=kept_unsuccessful,
     )
 
 
@@ -343,6 +351,7 @@ class ConversionSummary:
     worker_crashes: list[str] = field(default_factory=list)
     lost_episodes: list[int] = field(default_factory=list)
     excluded: dict[int, str] = field(default_factory=dict)
+    kept_unsuccessful: dict[int, str] = field(default_factory=dict)  # actors.record --keep-failed; why
     wall_seconds: float = 0.0
     startup_seconds: float = 0.0  # starting the workers' simulators, part of wall_seconds
 
@@ -478,10 +487,12 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
                 state_layout=result.state_layout, action_layout=result.action_layout,
             )
             writer = DatasetWriter(out_dir, meta, transitions_per_shard=transitions_per_shard)
-        if result.success:
+        if result.kept:
             writer.add_episode(result.episode_id, result.obs, result.actions, result.step_success)
             summary.n_converted += 1
             summary.n_transitions += result.n_transitions
+            if not result.success:
+                summary.kept_unsuccessful[result.episode_id] = result.reason
         else:
             writer.exclude_episode(result.episode_id, result.reason)
             summary.excluded[result.episode_id] = result.reason
@@ -598,6 +609,8 @@ def print_summary(summary: ConversionSummary, done: str = "converted") -> None:
     )
     for episode_id, reason in sorted(summary.excluded.items()):
         print(f"  excluded episode {episode_id}: {reason}", flush=True)
+    for episode_id, reason in sorted(summary.kept_unsuccessful.items()):
+        print(f"  kept unsuccessful episode {episode_id} (--keep-failed): {reason}", flush=True)
     for crash in summary.worker_crashes:
         print(f"  restarted after: {crash}", flush=True)
     if summary.lost_episodes:

@@ -8,8 +8,10 @@ the recorded target (one step, or two where the first is clipped), and the cloud
 kept. One simulation per episode, the same transitions (``tests/test_record.py`` compares them).
 
 Episode ids are the reset seeds. An episode whose expert fails is excluded, with the reason, in the
-manifest, as the converter excludes a failed replay. There is no ``trajectory.h5``: use
-``actors.generate`` where the official demo format is wanted, e.g. for other control modes.
+manifest, as the converter excludes a failed replay; ``--keep-failed`` keeps it (not a crashed one),
+e.g. the first ``--max-steps`` steps of a long soft-body plan, to check a task's path in minutes.
+There is no ``trajectory.h5``: use ``actors.generate`` where the official demo format is wanted, e.g.
+for other control modes.
 """
 
 from __future__ import annotations
@@ -76,10 +78,11 @@ class JointTargetEnv(gym.Wrapper):
 class RecordingWorker:
     """Hosts one training env and the task's expert; ``record(seed)`` runs one episode (a Ray actor)."""
 
-    def __init__(self, plan: ConversionPlan, max_steps: int | None, success_hold: int):
+    def __init__(self, plan: ConversionPlan, max_steps: int | None, success_hold: int, keep_failed: bool):
         self.plan = plan
         self.max_steps = max_steps
         self.success_hold = success_hold
+        self.keep_failed = keep_failed
         self.env = None
 
     def start(self) -> tuple[int, str | None]:
@@ -99,13 +102,15 @@ class RecordingWorker:
         success = outcome.success and not recorder.crashed
         reason = outcome.reason or ("the simulation crashed" if recorder.crashed else "")
         return recorded_episode(self.env.env, recorder, seed, success, reason, self.env.n_clipped,
-                                time.perf_counter() - started, self.plan.env.goal_points)
+                                time.perf_counter() - started, self.plan.env.goal_points,
+                                keep_unsuccessful=self.keep_failed and not recorder.crashed)
 
 
-def record_source(task: str, max_steps: int | None, success_hold: int) -> str:
+def record_source(task: str, max_steps: int | None, success_hold: int, keep_failed: bool = False) -> str:
     """Names where the episodes came from, for the split and the resume check (ids are the seeds)."""
     limit = "the task's time limit" if max_steps is None else f"max {max_steps} steps"
-    return f"actors.record:{task} expert, success held {success_hold} steps, {limit}"
+    kept = ", unsuccessful episodes kept" if keep_failed else ""
+    return f"actors.record:{task} expert, success held {success_hold} steps, {limit}{kept}"
 
 
 def record(
@@ -117,12 +122,14 @@ def record(
     workers: int = 2,
     max_steps: int | None = None,
     success_hold: int = SUCCESS_HOLD_STEPS,
+    keep_failed: bool = False,
     address: str | None = None,
     transitions_per_shard: int = 4096,
     progress: bool = True,
 ) -> ConversionSummary:
     """Record ``env.task``'s expert episodes with seeds ``seed .. seed + episodes - 1`` into shards in
-    ``out_dir``, rendered and controlled as ``env`` says.
+    ``out_dir``, rendered and controlled as ``env`` says; ``keep_failed`` also keeps the episodes whose
+    expert did not succeed (not those whose simulation crashed).
 
     Raises ConfigError / ShardError / EnvError for bad input, before writing anything. A rerun with the
     same arguments skips the seeds already recorded.
@@ -136,15 +143,15 @@ def record(
                           "and actors.convert for other modes")
     plan = ConversionPlan(env, source_mode=SOURCE_CONTROL_MODE)
     out_dir = Path(out_dir)
-    source = record_source(task, max_steps, success_hold)
+    source = record_source(task, max_steps, success_hold, keep_failed)
     writer = resume_writer(out_dir, plan, source, transitions_per_shard)
     finished = writer.finished_episode_ids() if writer is not None else set()
     seeds = range(seed, seed + episodes)
     todo = [s for s in seeds if s not in finished]
     summary = ConversionSummary(out_dir, n_episodes=episodes, n_skipped=episodes - len(todo))
     if todo:
-        write_episodes(RecordingWorker, (plan, max_steps, success_hold), "record", todo, None, plan, source,
-                       writer, summary, workers=workers, address=address,
+        write_episodes(RecordingWorker, (plan, max_steps, success_hold, keep_failed), "record", todo, None,
+                       plan, source, writer, summary, workers=workers, address=address,
                        transitions_per_shard=transitions_per_shard, progress=progress, on_start=None)
     elif writer is not None:
         writer.close()
@@ -173,6 +180,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--success-hold", type=int, default=SUCCESS_HOLD_STEPS,
                         help="end an episode once success has held this many steps "
                         f"(default {SUCCESS_HOLD_STEPS})")
+    parser.add_argument("--keep-failed", action="store_true",
+                        help="keep unsuccessful episodes too (not crashed ones), e.g. with --max-steps the "
+                        "first steps of a long plan, to check a task's path through the service in minutes; "
+                        "they are not demos of success, so leave this off for training data")
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
     return parser.parse_args(argv)
 
@@ -182,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = record(env_from_arguments(args, args.task), args.out, args.episodes, seed=args.seed,
                          workers=args.workers, max_steps=args.max_steps, success_hold=args.success_hold,
-                         address=args.address)
+                         keep_failed=args.keep_failed, address=args.address)
     except WorkItemError as exc:
         print(f"error: recording of seed {exc}; nothing kept for it, rerun to resume", file=sys.stderr)
         return 1

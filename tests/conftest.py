@@ -6,14 +6,17 @@ import os
 import pytest
 
 RECORDED_DEMO_TEST = "tests/test_soft_body_tasks.py::test_a_soft_body_task_trains_from_a_recorded_expert_demo"
-# Work units that may run beside the in-order tests, longest first (minutes in CI on 2 cores): the
-# soft-body tasks through learner.main (an expert demo recorded into shards at 2.5-7 s a step: Pour-v0
-# 230 steps, Excavate-v0 156, Hang-v0 160), the data-parallel runs (three short learner runs, each on a
-# Ray of its own), the rest of the soft-body file (IK plans, no physics) and the CUDA build check
-# (about 1.5 minutes). A node id belongs to the first unit it starts with.
+# Work units that may run beside the in-order tests, longest first (seconds in a suite run on 2 cores,
+# whose in-order tests took about 2,500 s): the Hang-v0 demo recorded into shards and trained through
+# learner.main (426), the Fill-v0 demo generated and converted (396), the first 30 steps of the Pour-v0
+# and Excavate-v0 demos the same way as Hang's (about 300 each), the data-parallel runs (282, three short
+# learner runs, each on a Ray of its own), the env checks of every task (164), the CUDA build check (102)
+# and the rest of the soft-body file (18, IK plans, no physics). A node id belongs to the first unit it
+# starts with.
 ALONGSIDE_UNITS = (
-    f"{RECORDED_DEMO_TEST}[Pour-v0]", f"{RECORDED_DEMO_TEST}[Excavate-v0]", f"{RECORDED_DEMO_TEST}[Hang-v0]",
-    "tests/test_data_parallel.py", "tests/test_soft_body_tasks.py", "tests/test_gpu_path.py",
+    f"{RECORDED_DEMO_TEST}[Hang-v0]", "tests/test_fill_expert.py", f"{RECORDED_DEMO_TEST}[Pour-v0]",
+    "tests/test_data_parallel.py", f"{RECORDED_DEMO_TEST}[Excavate-v0]", "tests/test_envs.py",
+    "tests/test_gpu_path.py", "tests/test_soft_body_tasks.py",
 )
 IN_ORDER = "in-order"
 UNIT_RANK = {unit: rank for rank, unit in enumerate((IN_ORDER, *ALONGSIDE_UNITS))}
@@ -27,9 +30,7 @@ def pytest_xdist_make_scheduler(config, log):
 
     The units are one test each, or one file, and a worker holds at most one test queued behind the
     one it runs (xdist's own scope scheduling queues up to three), so the side that finishes early
-    still finds work: with one fixed side for the soft-body tasks, the Pour-v0 test made that side
-    the suite's long pole (CI 2,951 s, against 1,868 s before it came). Long units first, short ones
-    last, so the two sides end close together.
+    still finds work. Long units first, short ones last, so the two sides end close together.
     (xdist's own ``loadgroup`` cannot do this under pytest 9, whose node ids it can no longer rename.)
     """
     from xdist.scheduler import LoadScopeScheduling

@@ -1,7 +1,7 @@
 """A whole Fill-v0 expert episode generated and converted on the real soft-body simulator (CPU path).
 
-About 12 minutes of single-core simulation. It runs with the in-order tests, which the soft-body tasks
-of ``ALONGSIDE_UNITS`` (conftest.py) run beside.
+About 7 minutes on a busy 2-core machine; one of the ``ALONGSIDE_UNITS`` (conftest.py) that run beside
+the in-order tests.
 """
 
 from __future__ import annotations

@@ -11,11 +11,11 @@ import pytest
 from test_convert import generate_demos
 
 from actors import record as record_cli
-from actors.convert import convert
+from actors.convert import convert, print_summary
 from actors.record import record
 from common.cli import run_cli
 from common.data.loader import LoaderConfig, ShardBatchSource
-from common.data.shards import MANIFEST_NAME, open_dataset
+from common.data.shards import MANIFEST_NAME, ShardError, open_dataset
 from common.envs import EnvConfig
 
 SEEDS = (20, 21)
@@ -88,6 +88,25 @@ def test_failed_expert_episode_is_excluded_with_its_reason(ray_cluster, tmp_path
     manifest = json.loads((tmp_path / "shards" / MANIFEST_NAME).read_text())
     [excluded] = manifest["excluded_episodes"]
     assert excluded["episode_id"] == 30 and "no success within 8 steps" in excluded["reason"]
+
+
+@pytest.mark.slow
+def test_keep_failed_keeps_the_cut_episode_counted_and_marked(ray_cluster, tmp_path: Path, capsys) -> None:
+    """The soft-body path tests record only the first steps of a long plan this way."""
+    out = tmp_path / "shards"
+    summary = record_pick(out, 1, 30, max_steps=8, keep_failed=True)
+    assert (summary.n_converted, summary.n_excluded, summary.n_transitions) == (1, 0, 8)
+    assert list(summary.kept_unsuccessful) == [30]
+    assert summary.kept_unsuccessful[30].startswith("no success within 8 steps")
+    dataset = open_dataset(out)
+    [episode] = dataset.episodes()
+    assert episode.n_transitions == 8 and not episode.success.any() and not dataset.excluded
+    assert dataset.meta.source.endswith(", unsuccessful episodes kept")
+    with pytest.raises(ShardError, match="source differ"):  # no resume that would mix the two kinds
+        record_pick(out, 2, 30, max_steps=8)
+    print_summary(summary, done="recorded")
+    printed = capsys.readouterr().out
+    assert "kept unsuccessful episode 30 (--keep-failed): no success within 8 steps" in printed
 
 
 @pytest.mark.parametrize(("extra", "message"), [

@@ -36,26 +36,41 @@ SMALL_SOFT_BODY_RUN = [
 ]
 
 
-# The shortest successful demo of each expert's measured unseen seeds (docs/experts.md): the test is
-# about the task's path through the service, the expert's success rate is measured there.
-SHORTEST_DEMO_SEEDS = {"Hang-v0": 3005, "Excavate-v0": 7003, "Pour-v0": 8005}  # 160, 156, 230 steps
+# Each expert's shortest successful demo among its measured unseen seeds (docs/experts.md), and how many
+# of its steps the test records: Hang-v0's whole demo (160 steps), the first 30 of Excavate-v0's (156)
+# and Pour-v0's (230), kept with --keep-failed. Whole, those two took 1,163 s and 1,954 s of a suite
+# run of 3,552 s on 2 cores, which CI must finish in 45 minutes. The test is about the task's path
+# through the service: the experts' success is measured in docs/experts.md, and the plan tests below
+# check their reach on 10 seeds without physics.
+RECORDED_DEMOS = {"Hang-v0": (3005, None), "Excavate-v0": (7003, 30), "Pour-v0": (8005, 30)}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", sorted(SHORTEST_DEMO_SEEDS))
+@pytest.mark.parametrize("task", sorted(RECORDED_DEMOS))
 def test_a_soft_body_task_trains_from_a_recorded_expert_demo(task, tmp_path):
-    """Expert demo recorded into shards (a success, no clipped step) -> GP2E training through
-    learner.main -> one evaluation episode."""
+    """Expert demo recorded into shards (Hang-v0: whole, a success; Excavate-v0, Pour-v0: its first 30
+    steps), no clipped step -> GP2E training through learner.main -> one evaluation episode."""
+    from common.data.shards import open_dataset
+
     shards, run_dir = tmp_path / "shards", tmp_path / "run"
+    seed, max_steps = RECORDED_DEMOS[task]
+    cut = [] if max_steps is None else ["--max-steps", str(max_steps), "--keep-failed"]
     recorded = subprocess.run(
-        [sys.executable, "-m", "actors.record", "--task", task, "--episodes", "1", "--seed",
-         str(SHORTEST_DEMO_SEEDS[task]), "--out", str(shards), "--workers", "1", "--n-points", "256",
-         "--frame", "ee", "--sim-device", "cpu"], cwd=REPO, capture_output=True, text=True, timeout=3600)
+        [sys.executable, "-m", "actors.record", "--task", task, "--episodes", "1", "--seed", str(seed),
+         "--out", str(shards), "--workers", "1", "--n-points", "256", "--frame", "ee", "--sim-device", "cpu",
+         *cut], cwd=REPO, capture_output=True, text=True, timeout=3600)
     assert recorded.returncode == 0, recorded.stderr[-3000:]
     kept = re.search(r"recorded (\d+) episodes .* excluded (\d+), .* clipped steps (\d+);", recorded.stdout)
     assert kept and kept.groups() == ("1", "0", "0"), recorded.stdout[-3000:]
-    manifest = json.loads((shards / "manifest.json").read_text())
-    assert manifest["meta"]["task"] == task and manifest["meta"]["control_mode"] == "pd_joint_delta_pos"
+    dataset = open_dataset(shards)
+    assert dataset.meta.task == task and dataset.meta.control_mode == "pd_joint_delta_pos"
+    [episode] = dataset.episodes()
+    if max_steps is None:
+        assert episode.success[-1] and "kept unsuccessful" not in recorded.stdout
+    else:
+        assert episode.n_transitions == max_steps
+        assert f"kept unsuccessful episode {seed} (--keep-failed): no success within {max_steps} steps" \
+            in recorded.stdout
     result = learner("--run-dir", str(run_dir), "--set", f"env.task={task}", "--set", f"data.shards={shards}",
                      *SMALL_SOFT_BODY_RUN, timeout=3600)
     assert result.returncode == 0, result.stderr[-3000:]

@@ -12,3 +12,29 @@ train_run() {
     $PY -m learner.main --run-dir "$run" "$@"
   fi
 }
+
+# The small files of each finished, evaluated run (config, logs, summary, evaluation; no checkpoints)
+# are copied under docs/results/records and committed, so a table over training seeds grows across
+# sessions and machines: python -m evaluator.table reads only these files.
+RECORDS=docs/results/records
+KEPT_FILES=(config.json summary.json train.jsonl eval.jsonl controller.jsonl eval_best.json diagnose_attention.json)
+
+# records_of RUN: where RUN's kept files go (runs/ablation/I_full -> docs/results/records/ablation/I_full).
+records_of() {
+  echo "$RECORDS/${1#runs/}"
+}
+
+# keep_records RUN: copy RUN's small files to records_of RUN.
+keep_records() {
+  local run=$1 kept
+  kept=$(records_of "$run")
+  mkdir -p "$kept"
+  for file in "${KEPT_FILES[@]}"; do
+    if [ -f "$run/$file" ]; then cp "$run/$file" "$kept/$file"; fi
+  done
+}
+
+# recorded RUN: true once RUN's evaluation is kept (it finished in this or an earlier session).
+recorded() {
+  [ -f "$(records_of "$1")/eval_best.json" ]
+}

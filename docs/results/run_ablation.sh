@@ -4,7 +4,7 @@
 # for STEPS steps with one evaluation at the end, then its checkpoint evaluated on EPISODES unseen seeds;
 # a GP2E row also gets evaluator.diagnose's attention measurements (diagnose_attention.json).
 # Usage: bash docs/results/run_ablation.sh [ROWS...]   (default: every row; STEPS=3000 EPISODES=50)
-# Reruns skip finished rows.
+# Reruns skip finished rows, and rows whose records are kept under docs/results/records (lib.sh).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source docs/results/lib.sh
@@ -37,6 +37,7 @@ ROWS=(${ROWS[*]})
 
 for row in "${ROWS[@]}"; do
   run=runs/ablation/${row}
+  if recorded "$run"; then continue; fi
   if [ ! -f "$run/summary.json" ]; then
     rm -rf "$run"
     overrides=()
@@ -56,4 +57,5 @@ for row in "${ROWS[@]}"; do
       --demos data/canary_v2/demos/trajectory.h5 --episodes 1 --max-episode-steps 1 \
       --json "$run/diagnose_attention.json" | grep -A2 "^attention" | sed "s|^|$row: |"
   fi
+  keep_records "$run"
 done

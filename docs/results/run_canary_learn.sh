@@ -3,7 +3,8 @@
 # points with 50 goal points, then the methods, each best checkpoint evaluated on 100 unseen episodes.
 # Usage: bash docs/results/run_canary_learn.sh [METHODS] [TRAINING_SEEDS...]   (default: "I IV" 0)
 # CHUNK=k trains with policy.action_chunk=k into runs/results/canary_learn_chunk<k>-... instead.
-# Reruns skip what is finished and resume an interrupted training run.
+# Reruns skip what is finished (also runs whose records are kept under docs/results/records, lib.sh)
+# and resume an interrupted training run.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source docs/results/lib.sh
@@ -27,6 +28,7 @@ fi
 for seed in "${SEEDS[@]}"; do
   for method in "${METHODS[@]}"; do
     run=runs/results/${name}-method_${method}-seed${seed}
+    if recorded "$run"; then continue; fi
     budget=()
     case "$method" in I|III) budget=(--set controller.stage_one_max_steps=8000) ;; esac
     train_run "$run" --config configs/results/canary_learn.toml --config "configs/methods/method_${method}.toml" \
@@ -35,5 +37,6 @@ for seed in "${SEEDS[@]}"; do
     [ -f "$run/eval_best.json" ] || $PY -m evaluator.main --checkpoint "$run/best.pt" --episodes 100 \
       --seeds 1 --workers 2 --max-episode-steps 200 --label "Method ${method}" \
       --json "$run/eval_best.json" | tee "$run/eval_best.txt"
+    keep_records "$run"
   done
 done

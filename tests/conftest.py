@@ -7,15 +7,15 @@ import pytest
 
 RECORDED_DEMO_TEST = "tests/test_soft_body_tasks.py::test_a_soft_body_task_trains_from_a_recorded_expert_demo"
 # Work units that may run beside the in-order tests, longest first (seconds in a suite run on 2 cores,
-# whose in-order tests took about 2,500 s): the Hang-v0 demo recorded into shards and trained through
-# learner.main (426), the Fill-v0 demo generated and converted (396), the first 30 steps of the Pour-v0
-# and Excavate-v0 demos the same way as Hang's (about 300 each), the data-parallel runs (282, three short
-# learner runs, each on a Ray of its own), the env checks of every task (164), the CUDA build check (102)
-# and the rest of the soft-body file (18, IK plans, no physics). A node id belongs to the first unit it
-# starts with.
+# whose in-order tests took about 2,100 s): the Fill-v0 demo generated and converted (474), the first 30
+# steps of the Pour-v0, Excavate-v0 and Hang-v0 demos recorded into shards and trained through
+# learner.main (387, 284, about 250), the data-parallel runs between them (300, three short learner runs,
+# each on a Ray of its own), the env checks of every task (about 160), the CUDA build check (95) and the
+# rest of the soft-body file (18, IK plans, no physics). A node id belongs to the first unit it starts
+# with.
 ALONGSIDE_UNITS = (
-    f"{RECORDED_DEMO_TEST}[Hang-v0]", "tests/test_fill_expert.py", f"{RECORDED_DEMO_TEST}[Pour-v0]",
-    "tests/test_data_parallel.py", f"{RECORDED_DEMO_TEST}[Excavate-v0]", "tests/test_envs.py",
+    "tests/test_fill_expert.py", f"{RECORDED_DEMO_TEST}[Pour-v0]", "tests/test_data_parallel.py",
+    f"{RECORDED_DEMO_TEST}[Excavate-v0]", f"{RECORDED_DEMO_TEST}[Hang-v0]", "tests/test_envs.py",
     "tests/test_gpu_path.py", "tests/test_soft_body_tasks.py",
 )
 IN_ORDER = "in-order"

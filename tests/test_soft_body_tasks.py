@@ -1,13 +1,13 @@
-"""Each soft-body task with an expert, through the service on the CPU path: one scripted demo recorded
-into shards (a success, no clipped step), a few training steps through ``learner.main`` as a user runs
-it, one evaluation episode.
+"""Each soft-body task with an expert, through the service on the CPU path: the first 30 steps of a
+scripted demo recorded into shards (no clipped step), a few training steps through ``learner.main`` as a
+user runs it, one evaluation episode.
 
 The demos are recorded by ``actors.record``: one simulation gives the transitions of ``actors.generate``
 + ``actors.convert``, as ``tests/test_record.py`` checks, where the two would simulate every step twice.
-A soft-body step costs 2.5-7 s here (Hang-v0 to Pour-v0), so even one simulation of the shortest measured
-demo per task is 10-25 minutes; these tests run beside the rest of the suite (``ALONGSIDE_UNITS`` in
-conftest.py). The conversion of each task's generated demos is measured in
-docs/experts.md and docs/results.md; the Fill-v0 demo's generation and conversion are tested in
+A soft-body step costs 2.5-7 s here (Hang-v0 to Pour-v0), so a whole demo per task would be 7-33 minutes
+of a busy machine; these tests run beside the rest of the suite (``ALONGSIDE_UNITS`` in conftest.py).
+The experts' success and the conversion of each task's generated demos are measured in docs/experts.md
+and docs/results.md; a whole Fill-v0 demo's generation and conversion are tested in
 ``tests/test_fill_expert.py``. The plans of Excavate-v0 and Pour-v0 are also checked without physics.
 """
 
@@ -36,41 +36,39 @@ SMALL_SOFT_BODY_RUN = [
 ]
 
 
-# Each expert's shortest successful demo among its measured unseen seeds (docs/experts.md), and how many
-# of its steps the test records: Hang-v0's whole demo (160 steps), the first 30 of Excavate-v0's (156)
-# and Pour-v0's (230), kept with --keep-failed. Whole, those two took 1,163 s and 1,954 s of a suite
-# run of 3,552 s on 2 cores, which CI must finish in 45 minutes. The test is about the task's path
-# through the service: the experts' success is measured in docs/experts.md, and the plan tests below
-# check their reach on 10 seeds without physics.
-RECORDED_DEMOS = {"Hang-v0": (3005, None), "Excavate-v0": (7003, 30), "Pour-v0": (8005, 30)}
+# Each expert's shortest successful demo among its measured unseen seeds (docs/experts.md), of which the
+# test records the first RECORDED_STEPS steps (kept with --keep-failed). Whole, the Pour-v0, Excavate-v0
+# and Hang-v0 demos (230, 156 and 160 steps) took 1,954 s, 1,163 s and 426 s of a suite run of 3,552 s
+# on 2 cores, which CI must finish in 45 minutes. The test is about the task's path through the service:
+# the experts' success is measured in docs/experts.md, the plan tests below check the Excavate-v0 and
+# Pour-v0 plans' reach on 10 seeds without physics, and test_fill_expert.py runs a whole soft-body
+# expert episode to success.
+RECORDED_DEMO_SEEDS = {"Hang-v0": 3005, "Excavate-v0": 7003, "Pour-v0": 8005}
+RECORDED_STEPS = 30
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", sorted(RECORDED_DEMOS))
+@pytest.mark.parametrize("task", sorted(RECORDED_DEMO_SEEDS))
 def test_a_soft_body_task_trains_from_a_recorded_expert_demo(task, tmp_path):
-    """Expert demo recorded into shards (Hang-v0: whole, a success; Excavate-v0, Pour-v0: its first 30
-    steps), no clipped step -> GP2E training through learner.main -> one evaluation episode."""
+    """The first steps of an expert demo recorded into shards, no clipped step -> GP2E training through
+    learner.main -> one evaluation episode."""
     from common.data.shards import open_dataset
 
     shards, run_dir = tmp_path / "shards", tmp_path / "run"
-    seed, max_steps = RECORDED_DEMOS[task]
-    cut = [] if max_steps is None else ["--max-steps", str(max_steps), "--keep-failed"]
+    seed = RECORDED_DEMO_SEEDS[task]
     recorded = subprocess.run(
         [sys.executable, "-m", "actors.record", "--task", task, "--episodes", "1", "--seed", str(seed),
-         "--out", str(shards), "--workers", "1", "--n-points", "256", "--frame", "ee", "--sim-device", "cpu",
-         *cut], cwd=REPO, capture_output=True, text=True, timeout=3600)
+         "--max-steps", str(RECORDED_STEPS), "--keep-failed", "--out", str(shards), "--workers", "1",
+         "--n-points", "256", "--frame", "ee", "--sim-device", "cpu"],
+        cwd=REPO, capture_output=True, text=True, timeout=3600)
     assert recorded.returncode == 0, recorded.stderr[-3000:]
     kept = re.search(r"recorded (\d+) episodes .* excluded (\d+), .* clipped steps (\d+);", recorded.stdout)
     assert kept and kept.groups() == ("1", "0", "0"), recorded.stdout[-3000:]
+    assert f"kept unsuccessful episode {seed} (--keep-failed): no success within {RECORDED_STEPS} steps" \
+        in recorded.stdout
     dataset = open_dataset(shards)
     assert dataset.meta.task == task and dataset.meta.control_mode == "pd_joint_delta_pos"
-    [episode] = dataset.episodes()
-    if max_steps is None:
-        assert episode.success[-1] and "kept unsuccessful" not in recorded.stdout
-    else:
-        assert episode.n_transitions == max_steps
-        assert f"kept unsuccessful episode {seed} (--keep-failed): no success within {max_steps} steps" \
-            in recorded.stdout
+    assert [episode.n_transitions for episode in dataset.episodes()] == [RECORDED_STEPS]
     result = learner("--run-dir", str(run_dir), "--set", f"env.task={task}", "--set", f"data.shards={shards}",
                      *SMALL_SOFT_BODY_RUN, timeout=3600)
     assert result.returncode == 0, result.stderr[-3000:]

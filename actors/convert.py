@@ -298,8 +298,7 @@ def recorded_episode(env, recorder: StepRecorder, episode_id: int, success: bool
     """What a worker sends back for one episode recorded in ``env``; only kept episodes carry clouds."""
     extra = env.last_raw_obs.get("extra", {})
     first_obs = recorder.observations[0] if recorder.observations else recorder.obs
-    kept_unsuccessful = keep_unsuccessful and not success and bool(recorder.observations)
-    keep = (success or kept_unsuccessful) and recorder.observations
+    keep = (success or keep_unsuccessful) and bool(recorder.observations)
     obs = {key: np.stack([o[key] for o in recorder.observations]) for key in ("xyz", "rgb", "state")} \
         if keep else {}
     return ConvertedEpisode(
@@ -319,7 +318,7 @@ def recorded_episode(env, recorder: StepRecorder, episode_id: int, success: bool
         goal_points=goal_points if "goal_pos" in extra else 0,
         state_layout=tuple(env.state_layout()),
         action_layout=tuple(env.action_layout()),
-        kept_unsuccessful=kept_unsuccessful,
+        kept_unsuccessful=keep and not success,
     )
 
 

@@ -23,6 +23,7 @@ import pytest
 import torch
 from test_learner_main import REPO, learner
 
+from common.data.shards import open_dataset
 from common.jsonl import read_jsonl
 from common.run_files import RunFiles
 
@@ -52,8 +53,6 @@ RECORDED_STEPS = 30
 def test_a_soft_body_task_trains_from_a_recorded_expert_demo(task, tmp_path):
     """The first steps of an expert demo recorded into shards, no clipped step -> GP2E training through
     learner.main -> one evaluation episode."""
-    from common.data.shards import open_dataset
-
     shards, run_dir = tmp_path / "shards", tmp_path / "run"
     seed = RECORDED_DEMO_SEEDS[task]
     recorded = subprocess.run(

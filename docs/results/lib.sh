@@ -24,14 +24,19 @@ records_of() {
   echo "$RECORDS/${1#runs/}"
 }
 
-# keep_records RUN: copy RUN's small files to records_of RUN.
+# keep_records RUN: copy RUN's small files to records_of RUN, into a staging folder renamed into place
+# at the end, so an interrupted copy leaves no record (and `recorded` stays false for the run).
 keep_records() {
-  local run=$1 kept
+  local run=$1 kept staging
   kept=$(records_of "$run")
-  mkdir -p "$kept"
+  staging="$kept.partial"
+  rm -rf "$staging"
+  mkdir -p "$staging"
   for file in "${KEPT_FILES[@]}"; do
-    if [ -f "$run/$file" ]; then cp "$run/$file" "$kept/$file"; fi
+    if [ -f "$run/$file" ]; then cp "$run/$file" "$staging/$file"; fi
   done
+  rm -rf "$kept"
+  mv "$staging" "$kept"
 }
 
 # recorded RUN: true once RUN's evaluation is kept (it finished in this or an earlier session).

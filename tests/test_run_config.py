@@ -4,9 +4,11 @@ Each value here was accepted before and then crashed the run later (a traceback 
 at torch.set_num_threads, at the metrics server) or silently did something else.
 """
 
+from pathlib import Path
+
 import pytest
 
-from common.config import ConfigError
+from common.config import ConfigError, to_dict
 from learner.config import load_run_config
 
 
@@ -44,3 +46,10 @@ def test_a_config_file_that_is_not_utf8_is_refused_naming_it(tmp_path):
     path.write_bytes('[run]\nname = "caf\xe9"\n'.encode("latin-1"))
     with pytest.raises(ConfigError, match="latin1.toml is not UTF-8"):
         load_run_config([path])
+
+
+def test_the_written_out_quickstart_is_the_default_run():
+    """configs/quickstart.toml says what a bare ``python -m learner.main`` runs; a default changed in the
+    code alone would make it lie."""
+    written = load_run_config([Path(__file__).resolve().parents[1] / "configs" / "quickstart.toml"])
+    assert to_dict(written) == to_dict(load_run_config([]))

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.data.shards import Dataset, DatasetMeta, ShardError, check_compatible, open_dataset
+from common.data.shards import Dataset, DatasetMeta, EpisodeBlock, ShardError, check_compatible, open_dataset
 
 _SHARD_ORDER_STREAM, _ROW_ORDER_STREAM, _POINT_STREAM = 0, 1, 2
 _BATCH_KEYS = ("xyz", "rgb", "state", "action")
@@ -446,13 +446,14 @@ class ShardBatchSource:
         total = np.zeros(self.state_dim)
         squares = np.zeros(self.state_dim)
         count = 0
-        for shard_id, ref in enumerate(self._shards):
+        for ref in self._shards:
             if ref.n_train == 0:
                 continue
-            state = self._read_train_rows(shard_id).arrays["state"].astype(np.float64)
-            total += state.sum(axis=0)
-            squares += np.square(state).sum(axis=0)
-            count += len(state)
+            for block in self._train_blocks(ref):
+                state = block.state.astype(np.float64)
+                total += state.sum(axis=0)
+                squares += np.square(state).sum(axis=0)
+                count += len(state)
         mean = total / count
         return mean, np.sqrt(np.maximum(squares / count - np.square(mean), 0.0))
 
@@ -532,15 +533,16 @@ class ShardBatchSource:
         first_step = key[0] * self._schedule.steps_per_epoch + spec.first_step
         return _ActiveWindow(key, spec.shard_ids, shards, offsets, rows, first_step, spec.n_steps)
 
-    def _read_train_rows(self, shard_id: int) -> _ResidentShard:
-        ref = self._shards[shard_id]
+    def _train_blocks(self, ref: _ShardRef) -> list[EpisodeBlock]:
+        """The shard's episode blocks that belong to the training split, as stored."""
         dataset = self.datasets[ref.dataset_index]
         source = dataset.meta.source
-        blocks = [
-            b
-            for b in dataset.read_shard(dataset.shards[ref.shard_index])
-            if (source, b.episode_id) not in self._validation_keys
-        ]
+        return [b for b in dataset.read_shard(dataset.shards[ref.shard_index])
+                if (source, b.episode_id) not in self._validation_keys]
+
+    def _read_train_rows(self, shard_id: int) -> _ResidentShard:
+        ref = self._shards[shard_id]
+        blocks = self._train_blocks(ref)
         arrays = {key: np.concatenate([getattr(b, key) for b in blocks]) for key in _BATCH_KEYS}
         episode_id = np.concatenate([np.full(b.n_transitions, b.episode_id, dtype=np.int64) for b in blocks])
         step_index = np.concatenate([b.step for b in blocks]).astype(np.int64)

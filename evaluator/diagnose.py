@@ -59,7 +59,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def open_loop(policy, blocks) -> dict[str, Any]:
-    """MSE of the policy mean against the demo actions, per action dimension."""
+    """MSE of the policy mean against the demo actions, per action dimension; a chunking policy is judged on
+    its chunk's first action, the one for the observation itself (the ensemble at rollout is closed loop)."""
     import torch
 
     predictions, actions = [], []

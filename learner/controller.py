@@ -333,18 +333,18 @@ class Controller:
             gain = result.success_rate - previous_peak.success_rate
             text = (
                 f"new peak {result.describe()}, {gain:+.2f} over {previous_peak.describe()} "
-                f"(needed > {needed:.2f})"
+                f"(needed > {needed:.3f})"
             )
         else:
             text = (
                 f"{result.describe()}: no new peak for {self._evals_since_peak} of {self.config.patience} "
-                f"evaluations (peak {previous_peak.describe()}; a new peak needs > {needed:.2f})"
+                f"evaluations (peak {previous_peak.describe()}; a new peak needs > {needed:.3f})"
             )
         if self._consecutive_drops:
             shortfall = self._best.success_rate - result.success_rate
             text += (
                 f"; below the best {self._best.describe()} by {shortfall:.2f}, more than the noise "
-                f"{numbers['drop_band']:.2f}, for {self._consecutive_drops} of {self.config.drop_k} "
+                f"{numbers['drop_band']:.3f}, for {self._consecutive_drops} of {self.config.drop_k} "
                 "evaluations"
             )
         return text
@@ -381,13 +381,13 @@ class Controller:
             return Trigger.DROP_PAST_PEAK, (
                 f"drop past the peak: {self._consecutive_drops} evaluations in a row below the best "
                 f"{self._best.describe()} by more than the noise band (latest {result.describe()}, "
-                f"{shortfall:.2f} below, noise {numbers['drop_band']:.2f})"
+                f"{shortfall:.2f} below, noise {numbers['drop_band']:.3f})"
             )
         if self._evals_since_peak >= config.patience:
             return Trigger.PLATEAU, (
                 f"plateau: no new peak for {self._evals_since_peak} evaluations "
                 f"(peak {self._peak.describe()} of stage {self._peak.stage}; latest {result.describe()}, "
-                f"a new peak needed > {numbers['new_peak_above']:.2f})"
+                f"a new peak needed > {numbers['new_peak_above']:.3f})"
             )
         return None
 

@@ -539,3 +539,12 @@ def test_the_log_records_the_trigger_and_old_logs_read_as_none(tmp_path):
     assert Decision.from_dict(records[-1]["decision"]).trigger is Trigger.PLATEAU
     old = {key: value for key, value in records[-1]["decision"].items() if key != "trigger"}
     assert Decision.from_dict(old).trigger is Trigger.NONE
+
+
+def test_a_new_peak_names_a_threshold_it_cleared():
+    """7/10 after 5/10 clears a noise band of 0.198; printed at two decimals the reason would say a 0.70
+    had to beat 0.70."""
+    driver = make_driver(episodes=10, min_evals=1)
+    _, rise = driver.feed(5, 7)
+    assert driver.controller.peak.version == 2
+    assert "(needed > 0.698)" in rise.reason

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 
 
@@ -133,8 +133,9 @@ class PairedComparison:
     p_value: float
 
 
-def paired_comparison(first: Mapping[int, bool], second: Mapping[int, bool]) -> PairedComparison:
-    """Compare per-seed successes (seed -> success) of two versions with McNemar's exact test.
+def paired_comparison(first: Mapping[Hashable, bool], second: Mapping[Hashable, bool]) -> PairedComparison:
+    """Compare per-seed successes (seed, or any key of an episode, -> success) of two versions with
+    McNemar's exact test.
 
     Only the discordant seeds (one version succeeds, the other fails) carry information about which is
     better; on a shared seed list this is far more sensitive than comparing two independent rates.
@@ -152,3 +153,8 @@ def paired_comparison(first: Mapping[int, bool], second: Mapping[int, bool]) -> 
         tail = sum(math.comb(discordant, i) for i in range(min(only_first, only_second) + 1))
         p_value = min(1.0, 2 * tail / 2**discordant)
     return PairedComparison(both, only_first, only_second, len(first) - both - discordant, p_value)
+
+
+def format_p_value(p_value: float) -> str:
+    """Two decimals, or two significant digits below 0.01, where "0.00" would hide how small it is."""
+    return f"{p_value:.2f}" if p_value >= 0.01 else f"{p_value:.1e}"

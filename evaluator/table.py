@@ -5,8 +5,9 @@ with ``python -m evaluator.main --checkpoint RUN_DIR/best.pt --json RUN_DIR/eval
 grouped by method (backbone and two-stage flag, named after the paper's ablation) and task. The first
 table gives success mean ± std over each group's training seeds; the second one row per run: its
 success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch, the last
-validation loss and the wall times. Nothing is re-evaluated, so the tables are exactly the numbers
-the runs wrote.
+validation loss and the wall times. With more than one method, a third table compares each method with
+the first (I: PointNet where present) over the training seeds both ran. Nothing is re-evaluated, so
+the tables are exactly the numbers the runs wrote.
 
 ``--ablation`` instead makes one row per run, named by its directory, against the first RUN_DIR as the
 reference: success with its 95% Wilson interval, the difference to the reference with its 95%
@@ -30,6 +31,7 @@ from evaluator.report import RunRecords
 from evaluator.stats import (
     difference_interval,
     format_mean_std,
+    format_p_value,
     format_table,
     paired_comparison,
     wilson_interval,
@@ -154,6 +156,51 @@ def runs_table(runs: list[SeedRun]) -> str:
     return "\n".join(lines)
 
 
+def comparison_table(runs: list[SeedRun]) -> str:
+    """Each method against the first, per task, over the training seeds both ran ("" for one method).
+
+    The difference of success is pooled over those seeds' episodes, with Newcombe's 95% interval (which
+    treats the two as independent, so it is wider than the pairing warrants). Where each seed's two runs
+    were evaluated on the same episode seeds, McNemar's exact p-value is taken over the (training seed,
+    episode seed) pairs, with the counts of pairs that succeed with both, only the method, only the
+    reference. The interval holds these training seeds fixed; the per-seed differences show how much
+    the training seed moves it.
+    """
+    groups = group_runs(runs)
+    methods = list(groups)
+    if len(methods) < 2:
+        return ""
+    reference_method = methods[0]
+    lines = [f"| method | against | task | training seeds | difference (95% CI) | paired p (McNemar) "
+             f"| both / only the method / only {reference_method} | per training seed |", "|---" * 8 + "|"]
+    for method in methods[1:]:
+        for task, seeds in groups[method].items():
+            references = {run.seed: run for run in groups[reference_method].get(task, [])}
+            pairs = [(run, references[run.seed]) for run in seeds if run.seed in references]
+            if not pairs:
+                continue
+            successes = sum(run.successes for run, _ in pairs)
+            episodes = sum(run.episodes for run, _ in pairs)
+            reference_successes = sum(reference.successes for _, reference in pairs)
+            reference_episodes = sum(reference.episodes for _, reference in pairs)
+            low, high = difference_interval(successes, episodes, reference_successes, reference_episodes)
+            difference = successes / episodes - reference_successes / reference_episodes
+            paired, counts = "other seeds", ""
+            if all(run.episode_successes and run.episode_successes.keys() == ref.episode_successes.keys()
+                   for run, ref in pairs):
+                comparison = paired_comparison(
+                    {(run.seed, seed): ok for run, _ in pairs for seed, ok in run.episode_successes.items()},
+                    {(ref.seed, seed): ok for _, ref in pairs for seed, ok in ref.episode_successes.items()})
+                paired = format_p_value(comparison.p_value)
+                counts = f"{comparison.both} / {comparison.only_first} / {comparison.only_second}"
+            per_seed = ", ".join(f"{run.seed}: {run.success_rate - reference.success_rate:+.2f}"
+                                 for run, reference in pairs)
+            interval = f"{difference:+.2f} ({low:+.2f} to {high:+.2f})"
+            lines.append(f"| {method} | {reference_method} | {task} | {len(pairs)} | {interval} | {paired} "
+                         f"| {counts} | {per_seed} |")
+    return "\n".join(lines)
+
+
 def ablation_table(runs: list[SeedRun]) -> str:
     """One row per run against the first: success, difference with its interval, paired p-value."""
     reference = runs[0]
@@ -170,8 +217,8 @@ def ablation_table(runs: list[SeedRun]) -> str:
             difference = f"{run.success_rate - reference.success_rate:+.2f} ({low:+.2f} to {high:+.2f})"
             seeds, reference_seeds = run.episode_successes.keys(), reference.episode_successes.keys()
             same_seeds = bool(seeds) and seeds == reference_seeds
-            paired = (f"{paired_comparison(run.episode_successes, reference.episode_successes).p_value:.2f}"
-                      if same_seeds else "other seeds")
+            paired = (format_p_value(paired_comparison(run.episode_successes, reference.episode_successes)
+                                     .p_value) if same_seeds else "other seeds")
         loss = "n/a" if run.last_validation_loss is None else f"{run.last_validation_loss:.4f}"
         lines.append(f"| {run.run_dir.name} | {run.method} | {success} | {difference} | {paired} "
                      f"| {run.steps:,} | {loss} |")
@@ -194,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.ablation:
         text = ablation_table(runs) + "\n"
     else:
-        text = f"{success_table(runs)}\n\n{runs_table(runs)}\n"
+        tables = [success_table(runs), runs_table(runs), comparison_table(runs)]
+        text = "\n\n".join(table for table in tables if table) + "\n"
     print(text, end="")
     if args.markdown:
         write_atomically(args.markdown, text)

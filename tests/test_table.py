@@ -14,6 +14,7 @@ import pytest
 from common.config import ConfigError
 from common.run_files import RunFiles
 from evaluator import table
+from evaluator.stats import format_p_value
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,3 +110,29 @@ def test_ablation_rows_against_the_first_run_with_paired_seeds(tmp_path):
     # 4 seeds where only the reference succeeds, none the other way: McNemar 2 * 0.5^4.
     assert "| -0.40 (" in rows[3] and "| 0.12 |" in rows[3]
     assert "| +0.00 (" in rows[4] and "| 1.00 |" in rows[4] and "III: GP2E" in rows[4]
+
+
+def test_methods_compared_over_the_training_seeds_both_ran(tmp_path):
+    def evaluated(backbone: str, two_stage: bool, seed: int, outcomes: list[bool]) -> table.SeedRun:
+        run_dir = write_run(tmp_path, backbone, two_stage, seed, [sum(outcomes)], episodes=len(outcomes))
+        records = [{"version": 1, "successes": sum(outcomes), "episodes": len(outcomes),
+                    "results": [{"seed": 200_000 + i, "success": s} for i, s in enumerate(outcomes)]}]
+        (run_dir / table.DEFAULT_EVAL_FILE).write_text(json.dumps(records))
+        return table.load_seed_run(run_dir)
+
+    runs = [evaluated("pointnet", False, 0, [True] * 5 + [False] * 5),
+            evaluated("pointnet", False, 1, [True] * 5 + [False] * 5),
+            evaluated("gp2e", True, 0, [True] * 9 + [False]),
+            evaluated("gp2e", True, 1, [True] * 3 + [False] * 7),
+            evaluated("gp2e", True, 2, [True] * 10)]
+    rows = table.comparison_table(runs).splitlines()
+    assert len(rows) == 3 and "only I: PointNet" in rows[0]
+    # Seed 2 has no PointNet run and is left out: 12/20 against 10/20. Pairs: seed 0 gives 4 only-GP2E
+    # pairs, seed 1 gives 2 only-PointNet pairs, so McNemar is over 6 discordant pairs.
+    assert rows[2].startswith("| IV: GP2E + two-stage | I: PointNet | PickCube-v0 | 2 | +0.10 (")
+    assert "| 0.69 | 8 / 4 / 2 | 0: +0.40, 1: -0.20 |" in rows[2]
+    assert table.comparison_table(runs[:2]) == ""
+
+
+def test_a_tiny_p_value_is_not_printed_as_zero():
+    assert format_p_value(0.0046) == "4.6e-03" and format_p_value(0.25) == "0.25"

@@ -78,11 +78,12 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def format_mean_std(values: Sequence[float], digits: int = 2) -> str:
-    """The paper's Table I cell, e.g. ``0.95 ± 0.02``; a single seed gives the mean alone (spread unknown)."""
+    """The paper's Table I cell, e.g. ``0.95 ± 0.02`` (thousands grouped, as in ``5,241 ± 846``); a single
+    seed gives the mean alone (spread unknown)."""
     mean, spread = mean_std(values)
     if math.isnan(spread):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {spread:.{digits}f}"
+        return f"{mean:,.{digits}f}"
+    return f"{mean:,.{digits}f} ± {spread:,.{digits}f}"
 
 
 def format_table(results: Mapping[str, Mapping[str, Sequence[float]]], digits: int = 2) -> str:

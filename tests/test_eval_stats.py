@@ -83,6 +83,7 @@ def test_format_mean_std_matches_the_table_one_form():
     assert format_mean_std([0.93, 0.95, 0.97]) == "0.95 ± 0.02"
     assert format_mean_std([0.0, 0.0, 0.0]) == "0.00 ± 0.00"
     assert format_mean_std([0.390, 0.394], digits=3) == "0.392 ± 0.003"
+    assert format_mean_std([5733.0, 4265.0], digits=0) == "4,999 ± 1,038"
 
 
 def test_single_seed_has_no_spread():

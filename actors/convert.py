@@ -505,7 +505,7 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
             write(waiting.pop(next_id))
             next_id = next(order, None)
         bar.set_postfix(kept=summary.n_converted, excluded=summary.n_excluded,
-                        restarts=pool.report.restarts, transitions=summary.n_transitions)
+                        restarts=pool.report.restarts, transitions=summary.n_transitions, refresh=False)
         bar.update()
 
     try:

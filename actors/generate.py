@@ -242,8 +242,8 @@ def _run_workers(worker: tuple, workers: int, address: str | None, parts: PartSt
     def on_result(seed: int, recorded: RecordedEpisode) -> None:
         parts.save(seed, recorded)
         counts["ok" if recorded.outcome.success else "dropped"] += 1
-        progress.set_postfix(
-            success=counts["ok"], failed=counts["dropped"], restarts=pool.report.restarts
+        progress.set_postfix(  # drawn by update(), so the counts never run ahead of the bar's own
+            success=counts["ok"], failed=counts["dropped"], restarts=pool.report.restarts, refresh=False
         )
         progress.update()
 

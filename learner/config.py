@@ -127,7 +127,7 @@ def _quickstart_env() -> EnvConfig:
 
 
 def _quickstart_policy() -> PolicyConfig:
-    return from_dict(PolicyConfig, {"backbone": "gp2e", "qvel": "drop"})
+    return from_dict(PolicyConfig, {"backbone": "gp2e", "qvel": "drop", "action_chunk": 10})
 
 
 def _quickstart_trainer() -> TrainerConfig:

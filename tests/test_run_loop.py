@@ -91,7 +91,7 @@ def synthetic_source() -> InMemoryBatchSource:
 
 
 def config_with(*overrides: str):
-    base = ["policy.backbone=pointnet", "policy.qvel=keep", "trainer.batch_size=8",
+    base = ["policy.backbone=pointnet", "policy.qvel=keep", "policy.action_chunk=1", "trainer.batch_size=8",
             "trainer.updates_per_round=2", "trainer.validation_batch_size=32",
             "trainer.keep_host_memory=false", "run.device=cpu", "eval.eval_every=1",
             "controller.patience=100", "controller.min_evals=100"]

@@ -338,7 +338,8 @@ class Controller:
         else:
             text = (
                 f"{result.describe()}: no new peak for {self._evals_since_peak} of {self.config.patience} "
-                f"evaluations (peak {previous_peak.describe()}; a new peak needs > {needed:.3f})"
+                f"evaluations (peak {previous_peak.describe()}; a new peak needs > {needed:.3f}"
+                f"{', out of reach with this many episodes per evaluation' if needed >= 1 else ''})"
             )
         if self._consecutive_drops:
             shortfall = self._best.success_rate - result.success_rate

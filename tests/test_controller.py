@@ -548,3 +548,13 @@ def test_a_new_peak_names_a_threshold_it_cleared():
     _, rise = driver.feed(5, 7)
     assert driver.controller.peak.version == 2
     assert "(needed > 0.698)" in rise.reason
+
+
+def test_a_peak_beyond_reach_is_said_to_be_so():
+    """After 9/10 the noise band of 10 episodes puts the next peak above 1; the reason says that no
+    success rate can reach it, so the patience count runs on to a plateau whatever comes."""
+    driver = make_driver(episodes=10, min_evals=1)
+    _, level = driver.feed(9, 9)
+    assert "out of reach with this many episodes per evaluation" in level.reason
+    _, _, _, low = make_driver(episodes=100).feed(10, 20, 30, 30)
+    assert "out of reach" not in low.reason

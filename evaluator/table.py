@@ -156,6 +156,18 @@ def runs_table(runs: list[SeedRun]) -> str:
     return "\n".join(lines)
 
 
+def difference_cell(successes: int, episodes: int, reference_successes: int, reference_episodes: int) -> str:
+    """``+0.09 (+0.02 to +0.15)``: the first rate minus the reference, with Newcombe's 95% interval."""
+    low, high = difference_interval(successes, episodes, reference_successes, reference_episodes)
+    difference = successes / episodes - reference_successes / reference_episodes
+    return f"{difference:+.2f} ({low:+.2f} to {high:+.2f})"
+
+
+def same_episode_seeds(run: SeedRun, reference: SeedRun) -> bool:
+    """Both runs were evaluated episode by episode on one seed list, so they can be paired."""
+    return bool(run.episode_successes) and run.episode_successes.keys() == reference.episode_successes.keys()
+
+
 def comparison_table(runs: list[SeedRun]) -> str:
     """Each method against the first, per task, over the training seeds both ran ("" for one method).
 
@@ -183,11 +195,8 @@ def comparison_table(runs: list[SeedRun]) -> str:
             episodes = sum(run.episodes for run, _ in pairs)
             reference_successes = sum(reference.successes for _, reference in pairs)
             reference_episodes = sum(reference.episodes for _, reference in pairs)
-            low, high = difference_interval(successes, episodes, reference_successes, reference_episodes)
-            difference = successes / episodes - reference_successes / reference_episodes
             paired, counts = "other seeds", ""
-            if all(run.episode_successes and run.episode_successes.keys() == ref.episode_successes.keys()
-                   for run, ref in pairs):
+            if all(same_episode_seeds(run, reference) for run, reference in pairs):
                 comparison = paired_comparison(
                     {(run.seed, seed): ok for run, _ in pairs for seed, ok in run.episode_successes.items()},
                     {(ref.seed, seed): ok for _, ref in pairs for seed, ok in ref.episode_successes.items()})
@@ -195,7 +204,7 @@ def comparison_table(runs: list[SeedRun]) -> str:
                 counts = f"{comparison.both} / {comparison.only_first} / {comparison.only_second}"
             per_seed = ", ".join(f"{run.seed}: {run.success_rate - reference.success_rate:+.2f}"
                                  for run, reference in pairs)
-            interval = f"{difference:+.2f} ({low:+.2f} to {high:+.2f})"
+            interval = difference_cell(successes, episodes, reference_successes, reference_episodes)
             lines.append(f"| {method} | {reference_method} | {task} | {len(pairs)} | {interval} | {paired} "
                          f"| {counts} | {per_seed} |")
     return "\n".join(lines)
@@ -212,13 +221,9 @@ def ablation_table(runs: list[SeedRun]) -> str:
         if run is reference:
             difference, paired = "reference", ""
         else:
-            low, high = difference_interval(run.successes, run.episodes, reference.successes,
-                                            reference.episodes)
-            difference = f"{run.success_rate - reference.success_rate:+.2f} ({low:+.2f} to {high:+.2f})"
-            seeds, reference_seeds = run.episode_successes.keys(), reference.episode_successes.keys()
-            same_seeds = bool(seeds) and seeds == reference_seeds
+            difference = difference_cell(run.successes, run.episodes, reference.successes, reference.episodes)
             paired = (format_p_value(paired_comparison(run.episode_successes, reference.episode_successes)
-                                     .p_value) if same_seeds else "other seeds")
+                                     .p_value) if same_episode_seeds(run, reference) else "other seeds")
         loss = "n/a" if run.last_validation_loss is None else f"{run.last_validation_loss:.4f}"
         lines.append(f"| {run.run_dir.name} | {run.method} | {success} | {difference} | {paired} "
                      f"| {run.steps:,} | {loss} |")

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from actors.pool import ActorPool, WorkItemError, run_episodes
+from actors.pool import ActorPool, PoolWorker, WorkItemError, run_episodes
 from actors.ray_work import connect_ray
 from common.cli import run_cli
 from common.config import ConfigError
@@ -168,7 +168,7 @@ class _Twin:
         return self.env.step(action)
 
 
-class ConversionWorker:
+class ConversionWorker(PoolWorker):
     """Hosts the target env (and the twin where the conversion needs one); a Ray actor in ``convert``."""
 
     def __init__(self, plan: ConversionPlan):

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from actors.pool import PoolWorker
 from common.config import from_dict
 from common.contracts import EpisodeResult, PolicySpec
 from common.envs import EnvConfig, EnvError, make_env
@@ -27,7 +28,7 @@ def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.nda
     return {name: tensor.detach().cpu().numpy() for name, tensor in state_dict.items()}
 
 
-class EvalWorker:
+class EvalWorker(PoolWorker):
     """Hosts one env; ``start()`` creates it, ``run_episode(version, [weights_ref], seed)`` plays one
     deterministic episode."""
 
@@ -54,9 +55,6 @@ class EvalWorker:
         except EnvError as exc:
             return os.getpid(), str(exc)
         return os.getpid(), None
-
-    def pid(self) -> int:
-        return os.getpid()
 
     def load_weights(self, version: int, weights: list[Any]) -> bool:
         """Load ``weights[0]`` (an ObjectRef or a state dict) unless ``version`` is the one held.

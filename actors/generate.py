@@ -27,7 +27,7 @@ import h5py
 
 from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, RecordedEpisode, record_episode
-from actors.pool import ActorPool, run_episodes
+from actors.pool import ActorPool, PoolWorker, run_episodes
 from actors.ray_work import connect_ray
 from common.atomic import write_atomically
 from common.cli import run_cli
@@ -40,7 +40,7 @@ TRAJECTORY_NAME = "trajectory"
 REPORT_FILE = "generation.json"
 
 
-class ExpertWorker:
+class ExpertWorker(PoolWorker):
     """One simulator and one expert; ``run(seed)`` records one episode (a Ray actor in ``generate``)."""
 
     def __init__(self, task: str, sim_device: str, max_steps: int | None, keep_failed: bool,

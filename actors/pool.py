@@ -12,17 +12,21 @@ queueing more buys nothing and would make a crash lose more). The fault model, t
 - An actor slot that dies ``max_attempts`` times without finishing an item or giving one up (deaths
   while starting count) fails the pool (``WorkersKeepDying``): otherwise an actor that cannot come up
   would be replaced forever.
+- An actor that died while idle (between items, e.g. an evaluator's actors between versions) is found
+  by the ``pid`` call sent ahead of each item: that death is counted and the actor replaced, but the
+  item is not charged a try. ``max_attempts`` idle deaths in a row fail the pool as well.
 - A simulator that cannot be created (``start`` returns an error) is ``WorkerStartError``, and an item
   whose method raises is ``WorkItemError``: retrying cannot help either.
 
-Actors offer ``start() -> (pid, error or None)`` and the work method. The pool is driven by its
-owner (``dispatch``, then ``collect``; it is safe to ``add`` and ``grow`` from another thread) and
-reaches actors through a backend: ``RayBackend`` for Ray actors, ``InProcessBackend`` for plain objects,
-so the fault model is a fast test as well as a real-cluster one.
+Actors offer ``start() -> (pid, error or None)``, ``pid()`` (``PoolWorker``) and the work method.
+The pool is driven by its owner (``dispatch``, then ``collect``; it is safe to ``add`` and ``grow``
+from another thread) and reaches actors through a backend: ``RayBackend`` for Ray actors,
+``InProcessBackend`` for plain objects, so the fault model is a fast test as well as a real-cluster one.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import deque
@@ -33,6 +37,14 @@ from typing import Any
 from common.envs.errors import EnvError
 
 DEFAULT_MAX_ATTEMPTS = 3
+
+
+class PoolWorker:
+    """What the pool calls on every actor besides ``start`` and the work method."""
+
+    def pid(self) -> int:
+        """The actor's process; answered ahead of each item, it shows the actor was alive then."""
+        return os.getpid()
 
 
 class WorkerStartError(EnvError):
@@ -166,6 +178,7 @@ class _Slot:
     busy: bool = True  # starting counts as busy
     started: bool = False
     deaths_in_a_row: int = 0
+    idle_deaths_in_a_row: int = 0
 
 
 class ActorPool:
@@ -187,6 +200,7 @@ class ActorPool:
         self._arguments: dict[Any, tuple] = {}
         self._attempts: dict[Any, int] = {}
         self._calls: dict[Any, tuple[int, Any]] = {}  # call -> (slot, item, or _STARTING)
+        self._probes: dict[Any, Any] = {}  # item call -> the pid call sent to its actor just before it
         self._lock = threading.Lock()
         self._created = time.perf_counter()
         self._first_started = False
@@ -228,7 +242,9 @@ class ActorPool:
                 if slot.busy:
                     continue
                 item = self._queue[0]
+                probe = self.backend.call(slot.actor, "pid", ())
                 call = self.backend.call(slot.actor, self.method, self._arguments[item])
+                self._probes[call] = probe
                 self._queue.popleft()
                 self._attempts[item] += 1
                 slot.busy = True
@@ -262,9 +278,7 @@ class ActorPool:
                 self.backend.kill(slot.actor)
             self._slots = []
             self._calls = {}
-
-    def _start(self, index: int) -> None:
-        self._calls[self.backend.call(self._slots[index].actor, "start", ())] = (index, _STARTING)
+            self._probes = {}
 
     def _started(self, index: int, call: Any) -> None:
         slot = self._slots[index]
@@ -284,11 +298,16 @@ class ActorPool:
 
     def _returned(self, index: int, item: Any, call: Any) -> list[Finished | Died]:
         slot = self._slots[index]
+        probe = self._probes.pop(call)
         try:
             result = self.backend.result(call)
         except WorkItemError as exc:
             raise WorkItemError(f"{item!r}: {exc}") from None
         except WorkerDied as exc:
+            if self._died_before(probe):
+                self._died_idle(index, item, str(exc))
+                return []
+            slot.idle_deaths_in_a_row = 0
             attempts = self._attempts[item]
             given_up = attempts >= self.max_attempts
             if given_up:
@@ -298,9 +317,30 @@ class ActorPool:
                 self._queue.appendleft(item)
             self._died(index, repr(item), str(exc), counts_against_actor=not given_up)
             return [Died(item, attempts, str(exc), given_up)]
-        slot.busy, slot.deaths_in_a_row = False, 0
+        slot.busy, slot.deaths_in_a_row, slot.idle_deaths_in_a_row = False, 0, 0
         self._forget(item)
         return [Finished(item, result)]
+
+    def _died_before(self, probe: Any) -> bool:
+        """Whether the actor was already dead when its item was sent: its ``pid`` call died too."""
+        try:
+            self.backend.result(probe)
+        except WorkerDied:
+            return True
+        return False
+
+    def _died_idle(self, index: int, item: Any, error: str) -> None:
+        """Requeue ``item`` uncharged and replace the actor, which died before the item reached it."""
+        slot = self._slots[index]
+        self._attempts[item] -= 1
+        self._queue.appendleft(item)
+        slot.idle_deaths_in_a_row += 1
+        self.report.crashes.append(f"worker pid {slot.pid} died while idle, before {item!r}: {error}")
+        self.report.restarts += 1
+        if slot.idle_deaths_in_a_row >= self.max_attempts:
+            raise WorkersKeepDying(f"a worker died {slot.idle_deaths_in_a_row} times while idle "
+                                   f"(limit {self.max_attempts}); last: {error}")
+        self._replace(index)
 
     def _died(self, index: int, doing: str, error: str, counts_against_actor: bool = True) -> None:
         """Count the death and replace the actor; a death that gave its item up is charged to the item."""
@@ -311,9 +351,13 @@ class ActorPool:
         if slot.deaths_in_a_row >= self.max_attempts:
             raise WorkersKeepDying(f"a worker died {slot.deaths_in_a_row} times without finishing an item "
                                    f"(limit {self.max_attempts}); last: {error}")
+        self._replace(index)
+
+    def _replace(self, index: int) -> None:
+        slot = self._slots[index]
         self.backend.kill(slot.actor)
         slot.actor, slot.pid, slot.busy = self.make_actor(), None, True
-        self._start(index)
+        self._calls[self.backend.call(slot.actor, "start", ())] = (index, _STARTING)
 
     def _forget(self, item: Any) -> None:
         del self._arguments[item]

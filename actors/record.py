@@ -42,7 +42,7 @@ from actors.convert import (
 )
 from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, run_episode
-from actors.pool import WorkItemError
+from actors.pool import PoolWorker, WorkItemError
 from common.cli import run_cli
 from common.config import ConfigError
 from common.envs import EnvConfig, EnvError, make_env
@@ -75,7 +75,7 @@ class JointTargetEnv(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "crashed": self.recorder.crashed}
 
 
-class RecordingWorker:
+class RecordingWorker(PoolWorker):
     """Hosts one training env and the task's expert; ``record(seed)`` runs one episode (a Ray actor)."""
 
     def __init__(self, plan: ConversionPlan, max_steps: int | None, success_hold: int, keep_failed: bool):

@@ -6,6 +6,8 @@ compared pair by pair. The actors are an ``actors.pool.ActorPool``, with its fau
 is replaced and its episode runs again with the same seed, so every evaluation holds every seed exactly
 once; deaths are counted, and a seed that killed its actor more than ``max_actor_restarts`` times (or an
 actor that keeps dying) fails the evaluator with an error that says so, instead of retrying forever.
+A version's ``actor_deaths`` are the deaths while its episodes ran; an actor that died idle (e.g.
+between versions) counts in ``total_deaths`` only.
 """
 
 from __future__ import annotations

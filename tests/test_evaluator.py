@@ -75,6 +75,28 @@ def test_killed_actor_is_restarted_and_its_seed_rerun(ray_cluster, tmp_path):
 
 
 @pytest.mark.slow
+def test_an_actor_killed_between_versions_is_replaced_and_charged_to_no_seed(ray_cluster):
+    """The one env actor is SIGKILLed while idle after version 1: version 2 still runs every seed, on
+    its replacement, and the death is counted for the evaluator but not as one of version 2's."""
+    spec, weights = policy_spec_and_weights()
+    config = EvalConfig(episodes=2, num_actors=1, max_episode_steps=3, max_actor_restarts=1)
+    evaluator = Evaluator(config, ENV_CONFIG, spec)
+    try:
+        evaluator.submit(WeightsVersion(1, 1, 1), weights)
+        (first,) = evaluator.wait(timeout=300)
+        pid = ray_cluster.get(evaluator.actors[0].pid.remote())
+        os.kill(pid, signal.SIGKILL)
+        while Path(f"/proc/{pid}").exists():
+            time.sleep(0.05)
+        evaluator.submit(WeightsVersion(2, 2, 1), weights)
+        (second,) = evaluator.wait(timeout=300)
+    finally:
+        evaluator.close()
+    assert first.actor_deaths == 0 and seeds_of(second) == seeds_of(first)
+    assert second.actor_deaths == 0 and evaluator.total_deaths == 1
+
+
+@pytest.mark.slow
 def test_an_actor_that_keeps_dying_fails_the_evaluation_clearly(ray_cluster):
     spec, weights = policy_spec_and_weights()
     config = EvalConfig(episodes=4, num_actors=1, max_episode_steps=25, max_actor_restarts=0)

@@ -6,6 +6,7 @@ test_evaluator.py (killed env actors); here each rule gets a fast test of its ow
 
 from __future__ import annotations
 
+import math
 import time
 
 import pytest
@@ -13,6 +14,7 @@ import pytest
 from actors.pool import (
     ActorPool,
     InProcessBackend,
+    PoolWorker,
     WorkerDied,
     WorkersKeepDying,
     WorkerStartError,
@@ -24,32 +26,50 @@ from evaluator.service import EvalConfig, Evaluator, EvaluatorError
 
 
 class Crashes:
-    """How often each item kills the worker that runs it, and how often starts die, over all workers."""
+    """How often each item kills the worker that runs it, how often starts die, after which items the
+    worker dies while idle, and from which worker on every new one dies right after starting."""
 
-    def __init__(self, items=None, starts=0):
+    def __init__(self, items=None, starts=0, idle_after=(), dead_from_worker=math.inf):
         self.items = dict(items or {})
         self.starts = starts
+        self.dead_from_worker = dead_from_worker
+        self.idle_after = set(idle_after)
         self.runs = []
         self.created = 0
 
 
-class FlakyWorker:
+class FlakyWorker(PoolWorker):
     """A worker whose process "dies" (raises WorkerDied) as ``crashes`` says."""
 
     def __init__(self, crashes: Crashes, start_error: str | None = None):
         self.crashes = crashes
         self.start_error = start_error
         crashes.created += 1
-        self.pid = 1000 + crashes.created
+        self.process = 1000 + crashes.created
+        self.dead = False
 
     def start(self):
         if self.crashes.starts > 0:
             self.crashes.starts -= 1
             raise WorkerDied("killed while starting")
-        return self.pid, self.start_error
+        if self.process - 1000 >= self.crashes.dead_from_worker:
+            self.dead = True  # came up, then died before its first item
+        return self.process, self.start_error
+
+    def pid(self):
+        self._raise_if_dead()
+        return self.process
+
+    def _raise_if_dead(self):
+        if self.dead:
+            raise WorkerDied("the process is gone")
 
     def run(self, item):
+        self._raise_if_dead()
         self.crashes.runs.append(item)
+        if item in self.crashes.idle_after:
+            self.crashes.idle_after.discard(item)
+            self.dead = True  # dies after returning this item, before it gets the next
         if self.crashes.items.get(item, 0) > 0:
             self.crashes.items[item] -= 1
             raise WorkerDied(f"segfault on {item}")
@@ -80,6 +100,22 @@ def test_an_item_that_kills_every_attempt_is_given_up_and_the_rest_still_run():
     results, report = run(list(range(5)), crashes, workers=1, max_attempts=3)
     assert results == {0: 0, 1: 10, 3: 30, 4: 40}
     assert report.gave_up == [2] and report.restarts == 3 and crashes.runs.count(2) == 3
+
+
+def test_a_worker_that_died_while_idle_is_replaced_without_charging_the_next_item_a_try():
+    """Item 1 reaches a worker that died after item 0, then kills one worker itself: with two tries,
+    charging it for the idle death as well would give it up."""
+    crashes = Crashes(items={1: 1}, idle_after={0})
+    results, report = run([0, 1, 2], crashes, workers=1, max_attempts=2)
+    assert results == {0: 0, 1: 10, 2: 20} and not report.gave_up
+    assert report.restarts == 2 and crashes.runs == [0, 1, 1, 2]
+    assert "died while idle, before 1" in report.crashes[0]
+
+
+def test_a_worker_that_keeps_dying_while_idle_fails_the_pool():
+    crashes = Crashes(idle_after={0}, dead_from_worker=2)  # every replacement dies before its first item
+    with pytest.raises(WorkersKeepDying, match="died 2 times while idle"):
+        run([0, 1, 2, 3], crashes, workers=1, max_attempts=2)
 
 
 def test_a_worker_that_keeps_dying_while_starting_fails_the_pool():
@@ -124,7 +160,7 @@ def test_dispatch_runs_no_further_ahead_of_the_oldest_unfinished_item_than_asked
     assert prepared == list(range(20)) and sorted(finished) == list(range(20))
 
 
-class ScriptedEvalWorker:
+class ScriptedEvalWorker(PoolWorker):
     """An env actor without a simulator: episode ``seed`` succeeds when the seed is even."""
 
     def __init__(self, crashes: Crashes):

@@ -199,8 +199,8 @@ class ActorPool:
         self._queue: deque[Any] = deque()
         self._arguments: dict[Any, tuple] = {}
         self._attempts: dict[Any, int] = {}
-        self._calls: dict[Any, tuple[int, Any]] = {}  # call -> (slot, item, or _STARTING)
-        self._probes: dict[Any, Any] = {}  # item call -> the pid call sent to its actor just before it
+        # call -> (slot, item or _STARTING, the pid call sent to the actor just before an item's call)
+        self._calls: dict[Any, tuple[int, Any, Any]] = {}
         self._lock = threading.Lock()
         self._created = time.perf_counter()
         self._first_started = False
@@ -216,7 +216,7 @@ class ActorPool:
                 slot = _Slot(self.make_actor())
                 call = self.backend.call(slot.actor, "start", ())
                 self._slots.append(slot)
-                self._calls[call] = (len(self._slots) - 1, _STARTING)
+                self._calls[call] = (len(self._slots) - 1, _STARTING, None)
 
     def add(self, item: Any, arguments: tuple | None = None) -> None:
         """Queue ``item``; the work method gets ``arguments`` (default: the item itself)."""
@@ -244,11 +244,10 @@ class ActorPool:
                 item = self._queue[0]
                 probe = self.backend.call(slot.actor, "pid", ())
                 call = self.backend.call(slot.actor, self.method, self._arguments[item])
-                self._probes[call] = probe
                 self._queue.popleft()
                 self._attempts[item] += 1
                 slot.busy = True
-                self._calls[call] = (index, item)
+                self._calls[call] = (index, item, probe)
                 started.append((item, slot.pid))
         if self.on_start is not None:  # outside the lock: the callback may use the pool
             for item, pid in started:
@@ -265,11 +264,11 @@ class ActorPool:
         events: list[Finished | Died] = []
         with self._lock:
             for call in ready:
-                index, item = self._calls.pop(call)
+                index, item, probe = self._calls.pop(call)
                 if item is _STARTING:
                     self._started(index, call)
                 else:
-                    events.extend(self._returned(index, item, call))
+                    events.extend(self._returned(index, item, call, probe))
         return events
 
     def shutdown(self) -> None:
@@ -278,7 +277,6 @@ class ActorPool:
                 self.backend.kill(slot.actor)
             self._slots = []
             self._calls = {}
-            self._probes = {}
 
     def _started(self, index: int, call: Any) -> None:
         slot = self._slots[index]
@@ -296,9 +294,8 @@ class ActorPool:
             self._first_started = True
             self.report.startup_seconds = time.perf_counter() - self._created
 
-    def _returned(self, index: int, item: Any, call: Any) -> list[Finished | Died]:
+    def _returned(self, index: int, item: Any, call: Any, probe: Any) -> list[Finished | Died]:
         slot = self._slots[index]
-        probe = self._probes.pop(call)
         try:
             result = self.backend.result(call)
         except WorkItemError as exc:
@@ -357,7 +354,7 @@ class ActorPool:
         slot = self._slots[index]
         self.backend.kill(slot.actor)
         slot.actor, slot.pid, slot.busy = self.make_actor(), None, True
-        self._calls[self.backend.call(slot.actor, "start", ())] = (index, _STARTING)
+        self._calls[self.backend.call(slot.actor, "start", ())] = (index, _STARTING, None)
 
     def _forget(self, item: Any) -> None:
         del self._arguments[item]

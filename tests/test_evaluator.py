@@ -86,8 +86,10 @@ def test_an_actor_killed_between_versions_is_replaced_and_charged_to_no_seed(ray
         (first,) = evaluator.wait(timeout=300)
         pid = ray_cluster.get(evaluator.actors[0].pid.remote())
         os.kill(pid, signal.SIGKILL)
-        while Path(f"/proc/{pid}").exists():
+        deadline = time.monotonic() + 300
+        while pid in eval_worker_pids() and time.monotonic() < deadline:
             time.sleep(0.05)
+        assert pid not in eval_worker_pids(), "the killed env actor's process is still there"
         evaluator.submit(WeightsVersion(2, 2, 1), weights)
         (second,) = evaluator.wait(timeout=300)
     finally:

@@ -200,3 +200,34 @@ def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_
         thread.join()
     assert overlaps == [1, 1, 1]
     assert FakeModule(dll="loaded").load("cpu") and len(overlaps) == 3
+
+
+SDF_CACHE_BUILD = """
+import os, sys
+from pathlib import Path
+from common.envs import EnvConfig, cpu_path, make_env
+cpu_path.sdf_cache_dir = lambda: Path(sys.argv[1])
+forks = []
+os.register_at_fork(before=lambda: forks.append(1))
+env = make_env(EnvConfig(task="Fill-v0", sim_device="cpu", n_points=64))
+obs, _ = env.reset(seed=0)
+env.close()
+print("forks", len(forks), "points", obs["xyz"].shape[0], flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_two_envs_starting_on_an_empty_sdf_cache_build_it_once_without_forking(tmp_path):
+    """ManiSkill2 builds a task's SDF cache with a forking multiprocessing.Pool; forked from a Ray
+    actor's process it hung for an hour in CI. Built in-process under a lock, two envs starting at once
+    build it once and both come up."""
+    sdf_dir = tmp_path / "sdf"
+    processes = [subprocess.Popen([sys.executable, "-c", SDF_CACHE_BUILD, str(sdf_dir)], cwd=REPO,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for _ in range(2)]
+    outputs = [process.communicate(timeout=1800) for process in processes]
+    for process, (stdout, stderr) in zip(processes, outputs, strict=True):
+        assert process.returncode == 0, stderr[-3000:]
+        assert "forks 0 points 64" in stdout, stdout[-3000:]
+    assert sum(stdout.count("generating cached SDF volumes") for stdout, _ in outputs) == 1
+    assert (sdf_dir / "FillEnv.sdf").is_file()

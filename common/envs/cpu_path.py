@@ -13,6 +13,8 @@ installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements b
   sent to the CPU, particles uploaded to the renderer through SAPIEN's attribute API instead of a
   CUDA-Vulkan shared buffer, and Pinch's CUDA-only Chamfer distance replaced by a KD-tree.
 
+On either device the SDF cache lives in our cache and is built in-process, one process at a time.
+
 ``activate("cuda")`` applies none of the CPU patches; it loads the CUDA build of ``gpu_path`` instead.
 """
 
@@ -548,19 +550,57 @@ def _copy_array_to_numpy_cpu(self, array, length):
     return np.array(array.numpy()[:length], copy=True)
 
 
+def sdf_cache_dir() -> Path:
+    return cache_root() / "sdf"
+
+
+class _InProcessPool:
+    """Stands in for ``multiprocessing.Pool`` while ManiSkill2 builds an SDF cache: its ``Pool(8)``
+    forks the env actor's process, and a fork of a Ray worker (its threads, its SIGTERM handler) hung
+    there for an hour in CI. The build runs once per machine and task, on a few meshes."""
+
+    def __init__(self, *_args, **_kwargs):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_exc):
+        return False
+
+    def imap(self, function, items):
+        return map(function, items)
+
+
 def _redirect_sdf_cache() -> None:
-    """ManiSkill2 writes its SDF cache next to its own sources; keep it in our cache instead."""
+    """ManiSkill2 writes its SDF cache next to its own sources; keep it in our cache instead, build it
+    without forking, and let one process at a time build or read it, so that env actors starting
+    together on a fresh machine build it once and never read each other's half-written file."""
+    import multiprocessing
+
     from mani_skill2.envs.mpm.base_env import MPMBaseEnv
 
     if isinstance(MPMBaseEnv.__dict__.get("sdf_cache"), property):
         return
-    sdf_dir = cache_root() / "sdf"
+    setup_bodies = MPMBaseEnv._setup_mpm_bodies
 
     def cache_path(env) -> str:
-        sdf_dir.mkdir(parents=True, exist_ok=True)
-        return str(sdf_dir / f"{type(env).__name__}.sdf")
+        return str(sdf_cache_dir() / f"{type(env).__name__}.sdf")
+
+    def setup_bodies_unforked(env):
+        directory = sdf_cache_dir()
+        directory.mkdir(parents=True, exist_ok=True)
+        forking_pool = multiprocessing.Pool
+        with open(directory / ".sdf-build.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            multiprocessing.Pool = _InProcessPool
+            try:
+                return setup_bodies(env)
+            finally:
+                multiprocessing.Pool = forking_pool
 
     MPMBaseEnv.sdf_cache = property(cache_path, lambda env, _ignored: None)
+    MPMBaseEnv._setup_mpm_bodies = setup_bodies_unforked
 
 
 def _activate_cpu() -> None:

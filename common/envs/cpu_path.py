@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import functools
 import hashlib
 import os
 import shutil
@@ -587,6 +588,7 @@ def _redirect_sdf_cache() -> None:
     def cache_path(env) -> str:
         return str(sdf_cache_dir() / f"{type(env).__name__}.sdf")
 
+    @functools.wraps(setup_bodies)
     def setup_bodies_unforked(env):
         directory = sdf_cache_dir()
         directory.mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,15 @@ from typing import Any
 
 import numpy as np
 
-from actors.pool import ActorPool, PoolWorker, WorkItemError, run_episodes
+from actors.pool import (
+    DEFAULT_TIME_LIMIT_S,
+    ActorPool,
+    PoolWorker,
+    WorkItemError,
+    add_episode_time_limit_argument,
+    episode_time_limit,
+    run_episodes,
+)
 from actors.ray_work import connect_ray
 from common.cli import run_cli
 from common.config import ConfigError
@@ -384,11 +392,13 @@ def convert(
     transitions_per_shard: int = 4096,
     progress: bool = True,
     on_start: Callable[[int, int], None] | None = None,
+    time_limit: float | None = DEFAULT_TIME_LIMIT_S,
 ) -> ConversionSummary:
     """Convert ``demos_path`` into shards in ``out_dir``, rendered and controlled as ``env`` says (demos
     of a task other than ``env.task`` are refused); see the module docstring.
 
-    ``on_start(episode_id, worker_pid)`` is called as each episode is handed to a worker.
+    ``on_start(episode_id, worker_pid)`` is called as each episode is handed to a worker; a replay still
+    running after ``time_limit`` seconds has its worker killed and runs again.
     Raises DemoError / ShardError / ConfigError / EnvError for bad input, before writing anything.
     """
     started = time.perf_counter()
@@ -410,7 +420,8 @@ def convert(
         if todo:
             write_episodes(ConversionWorker, (plan,), "convert", todo, demos.episode, plan, source, writer,
                            summary, workers=workers, address=address,
-                           transitions_per_shard=transitions_per_shard, progress=progress, on_start=on_start)
+                           transitions_per_shard=transitions_per_shard, progress=progress, on_start=on_start,
+                           time_limit=time_limit)
         elif writer is not None:
             writer.close()  # nothing left: the manifest is marked complete (a run may have died at the end)
     finally:
@@ -452,8 +463,9 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
                    payload: Callable[[int], Any] | None, plan: ConversionPlan, source: str,
                    writer: DatasetWriter | None, summary: ConversionSummary, *, workers: int,
                    address: str | None, transitions_per_shard: int, progress: bool,
-                   on_start: Callable[[int, int], None] | None) -> None:
+                   on_start: Callable[[int, int], None] | None, time_limit: float | None) -> None:
     """Run ``method`` of ``worker_type`` actors on the episode ids ``todo`` and write what comes back.
+    An episode still running after ``time_limit`` seconds has its worker killed and runs again.
 
     ``payload(episode_id)`` is what the method receives (the id itself without one). Episodes are
     written in id order, whatever order the workers finish in, so an interrupted run resumes to the same
@@ -467,7 +479,8 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
     # per core in every worker; one thread gave 1.45x the throughput per worker on a loaded 2-core box).
     threads = {"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
     worker_class = ray.remote(num_cpus=1, runtime_env={"env_vars": threads})(worker_type)
-    pool = ActorPool(lambda: worker_class.remote(*worker_args), method, on_start=on_start)
+    pool = ActorPool(lambda: worker_class.remote(*worker_args), method, on_start=on_start,
+                     item_time_limit=time_limit)
     out_dir = summary.out_dir
     waiting: dict[int, ConvertedEpisode] = {}
     order = iter(todo)
@@ -568,6 +581,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "(default: the demo file's env id)")
     add_env_arguments(parser)
     parser.add_argument("--level-dir", default=None, help="Pinch/Write level files (default: ManiSkill2's)")
+    add_episode_time_limit_argument(parser)
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
     return parser.parse_args(argv)
 
@@ -587,7 +601,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         env = env_from_arguments(args, args.task if args.task is not None else demo_task(args.demos))
-        summary = convert(args.demos, args.out, env, workers=args.workers, address=args.address)
+        summary = convert(args.demos, args.out, env, workers=args.workers, address=args.address,
+                          time_limit=episode_time_limit(args.episode_time_limit))
     except (DemoError, ShardError) as exc:
         raise ConfigError(str(exc)) from None
     except WorkItemError as exc:

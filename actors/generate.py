@@ -27,7 +27,14 @@ import h5py
 
 from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, RecordedEpisode, record_episode
-from actors.pool import ActorPool, PoolWorker, run_episodes
+from actors.pool import (
+    DEFAULT_TIME_LIMIT_S,
+    ActorPool,
+    PoolWorker,
+    add_episode_time_limit_argument,
+    episode_time_limit,
+    run_episodes,
+)
 from actors.ray_work import connect_ray
 from common.atomic import write_atomically
 from common.cli import run_cli
@@ -87,6 +94,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--success-hold", type=int, default=SUCCESS_HOLD_STEPS,
                         help="end an episode once success has held this many steps: the demo then shows "
                         f"the policy how to stay at the goal (default {SUCCESS_HOLD_STEPS})")
+    add_episode_time_limit_argument(parser)
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
     return parser.parse_args(argv)
 
@@ -170,8 +178,10 @@ def merge_parts(parts: PartStore, seeds: Sequence[int], out_dir: Path) -> int:
 
 def generate(task: str, episodes: int, out_dir: str | Path, *, seed: int = 0, workers: int = 2,
              sim_device: str = "auto", max_steps: int | None = None, keep_failed: bool = False,
-             success_hold: int = SUCCESS_HOLD_STEPS, address: str | None = None) -> dict[str, Any]:
+             success_hold: int = SUCCESS_HOLD_STEPS, address: str | None = None,
+             time_limit: float | None = DEFAULT_TIME_LIMIT_S) -> dict[str, Any]:
     """Run the expert on seeds ``seed .. seed + episodes - 1`` into ``out_dir``; see the module docstring.
+    An episode still running after ``time_limit`` seconds has its worker killed and runs again.
 
     Returns the generation report (what ``generation.json`` holds, plus ``gave_up``: seeds whose workers
     kept dying, for which nothing was written). Raises ConfigError for bad settings before writing
@@ -192,9 +202,10 @@ def generate(task: str, episodes: int, out_dir: str | Path, *, seed: int = 0, wo
     report = None
     if todo:
         worker = (task, sim_device, max_steps, keep_failed, success_hold)
-        report = _run_workers(worker, workers, address, parts, todo, len(seeds))
+        report = _run_workers(worker, workers, address, parts, todo, len(seeds), time_limit)
         if report.gave_up:
-            return {"task": task, "gave_up": report.gave_up, "worker_restarts": report.restarts}
+            return {"task": task, "gave_up": report.gave_up, "worker_restarts": report.restarts,
+                    "last_crash": report.crashes[-1]}
     outcomes = [parts.outcome(s) for s in seeds]
     n_kept = merge_parts(parts, seeds, out_dir)
     summary = _summary(task, sim_device, outcomes, n_kept, report, time.perf_counter() - started)
@@ -208,10 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out)
     summary = generate(args.task, args.episodes, out_dir, seed=args.seed, workers=args.workers,
                        sim_device=args.sim_device, max_steps=args.max_steps, keep_failed=args.keep_failed,
-                       success_hold=args.success_hold, address=args.address)
+                       success_hold=args.success_hold, address=args.address,
+                       time_limit=episode_time_limit(args.episode_time_limit))
     if summary["gave_up"]:
         print(f"error: {len(summary['gave_up'])} episodes lost their worker {summary['worker_restarts']} "
-              f"times (seeds {summary['gave_up']}); rerun the same command to retry them", file=sys.stderr)
+              f"times (seeds {summary['gave_up']}; last: {summary['last_crash']}); rerun the same command "
+              "to retry them", file=sys.stderr)
         return 1
     n_kept = summary["n_kept"]
     print(f"{args.task}: expert success {summary['n_success']}/{summary['n_episodes']} "
@@ -228,14 +241,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run_workers(worker: tuple, workers: int, address: str | None, parts: PartStore, todo: list[int],
-                 total: int):
+                 total: int, time_limit: float | None):
     import ray
     from tqdm import tqdm
 
     task = worker[0]
     connect_ray(address, num_cpus=workers)
     worker_class = ray.remote(num_cpus=1)(ExpertWorker)
-    pool = ActorPool(lambda: worker_class.remote(*worker), "run")
+    pool = ActorPool(lambda: worker_class.remote(*worker), "run", item_time_limit=time_limit)
     progress = tqdm(total=total, initial=total - len(todo), unit="episode", desc=f"{task} expert")
     counts = {"ok": 0, "dropped": 0}
 

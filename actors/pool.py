@@ -15,6 +15,10 @@ queueing more buys nothing and would make a crash lose more). The fault model, t
 - An actor that died while idle (between items, e.g. an evaluator's actors between versions) is found
   by the ``pid`` call sent ahead of each item: that death is counted and the actor replaced, but the
   item is not charged a try. ``max_attempts`` idle deaths in a row fail the pool as well.
+- A call that has not answered within its time limit (``start_time_limit`` for an actor's start,
+  ``item_time_limit`` for an item; None: never) is taken for a hung actor, a deadlocked simulator or a
+  forked child that never returns: the actor is killed and the death handled as any other, so the
+  item runs again on a fresh actor. Without it a hang stalls the whole job, silently, for ever.
 - A simulator that cannot be created (``start`` returns an error) is ``WorkerStartError``, and an item
   whose method raises is ``WorkItemError``: retrying cannot help either.
 
@@ -26,6 +30,7 @@ from another thread) and reaches actors through a backend: ``RayBackend`` for Ra
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -34,9 +39,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from common.config import ConfigError
 from common.envs.errors import EnvError
 
 DEFAULT_MAX_ATTEMPTS = 3
+# Far above any honest call: a whole soft-body episode recorded on 2 busy cores took about 2,000 s, a
+# start that builds ManiSkill2's SDF cache minutes. A limit only has to end a hang, not a slow episode.
+DEFAULT_TIME_LIMIT_S = 7200.0
 
 
 class PoolWorker:
@@ -172,6 +181,17 @@ _STARTING = object()  # marks a call to an actor's start()
 
 
 @dataclass
+class _InFlight:
+    """A call in flight: its actor's slot, its item (or _STARTING), the ``pid`` call sent just ahead of
+    an item's call, and when it is taken for hung (time.monotonic())."""
+
+    slot: int
+    item: Any
+    probe: Any
+    deadline: float
+
+
+@dataclass
 class _Slot:
     actor: Any
     pid: int | None = None
@@ -186,12 +206,19 @@ class ActorPool:
 
     def __init__(self, make_actor: Callable[[], Any], method: str, *,
                  max_attempts: int = DEFAULT_MAX_ATTEMPTS, backend: Any = None,
-                 on_start: Callable[[Any, int | None], None] | None = None):
+                 on_start: Callable[[Any, int | None], None] | None = None,
+                 start_time_limit: float | None = DEFAULT_TIME_LIMIT_S,
+                 item_time_limit: float | None = DEFAULT_TIME_LIMIT_S):
         if max_attempts < 1:
             raise ValueError(f"max_attempts must be at least 1, got {max_attempts}")
+        for name, limit in (("start_time_limit", start_time_limit), ("item_time_limit", item_time_limit)):
+            if limit is not None and not limit > 0:
+                raise ValueError(f"{name} must be positive seconds or None, got {limit}")
         self.make_actor = make_actor
         self.method = method
         self.max_attempts = max_attempts
+        self.start_time_limit = start_time_limit
+        self.item_time_limit = item_time_limit
         self.backend = backend if backend is not None else RayBackend()
         self.on_start = on_start
         self.report = PoolReport()
@@ -199,8 +226,7 @@ class ActorPool:
         self._queue: deque[Any] = deque()
         self._arguments: dict[Any, tuple] = {}
         self._attempts: dict[Any, int] = {}
-        # call -> (slot, item or _STARTING, the pid call sent to the actor just before an item's call)
-        self._calls: dict[Any, tuple[int, Any, Any]] = {}
+        self._calls: dict[Any, _InFlight] = {}
         self._lock = threading.Lock()
         self._created = time.perf_counter()
         self._first_started = False
@@ -214,9 +240,8 @@ class ActorPool:
         with self._lock:
             for _ in range(count):
                 slot = _Slot(self.make_actor())
-                call = self.backend.call(slot.actor, "start", ())
                 self._slots.append(slot)
-                self._calls[call] = (len(self._slots) - 1, _STARTING, None)
+                self._send_start(len(self._slots) - 1)
 
     def add(self, item: Any, arguments: tuple | None = None) -> None:
         """Queue ``item``; the work method gets ``arguments`` (default: the item itself)."""
@@ -247,7 +272,7 @@ class ActorPool:
                 self._queue.popleft()
                 self._attempts[item] += 1
                 slot.busy = True
-                self._calls[call] = (index, item, probe)
+                self._calls[call] = _InFlight(index, item, probe, self._deadline(self.item_time_limit))
                 started.append((item, slot.pid))
         if self.on_start is not None:  # outside the lock: the callback may use the pool
             for item, pid in started:
@@ -257,18 +282,22 @@ class ActorPool:
         """Wait up to ``timeout`` seconds (None: until one returns) for calls; what they gave, in order."""
         with self._lock:
             calls = list(self._calls)
+            nearest_deadline = min((flight.deadline for flight in self._calls.values()), default=math.inf)
         if not calls:
             time.sleep(timeout or 0.0)
             return []
-        ready = self.backend.wait(calls, timeout)
+        until_deadline = max(0.0, nearest_deadline - time.monotonic())
+        wait_for = min(math.inf if timeout is None else timeout, until_deadline)
+        ready = self.backend.wait(calls, None if wait_for == math.inf else wait_for)
         events: list[Finished | Died] = []
         with self._lock:
             for call in ready:
-                index, item, probe = self._calls.pop(call)
-                if item is _STARTING:
-                    self._started(index, call)
+                flight = self._calls.pop(call)
+                if flight.item is _STARTING:
+                    self._started(flight.slot, call)
                 else:
-                    events.extend(self._returned(index, item, call, probe))
+                    events.extend(self._returned(flight.slot, flight.item, call, flight.probe))
+            events.extend(self._kill_overdue())
         return events
 
     def shutdown(self) -> None:
@@ -304,19 +333,40 @@ class ActorPool:
             if self._died_before(probe):
                 self._died_idle(index, item, str(exc))
                 return []
-            slot.idle_deaths_in_a_row = 0
-            attempts = self._attempts[item]
-            given_up = attempts >= self.max_attempts
-            if given_up:
-                self._forget(item)
-                self.report.gave_up.append(item)
-            else:
-                self._queue.appendleft(item)
-            self._died(index, repr(item), str(exc), counts_against_actor=not given_up)
-            return [Died(item, attempts, str(exc), given_up)]
+            return self._died_on_item(index, item, str(exc))
         slot.busy, slot.deaths_in_a_row, slot.idle_deaths_in_a_row = False, 0, 0
         self._forget(item)
         return [Finished(item, result)]
+
+    def _died_on_item(self, index: int, item: Any, error: str) -> list[Died]:
+        """Requeue ``item`` (or give it up on its last attempt) and replace its actor."""
+        self._slots[index].idle_deaths_in_a_row = 0
+        attempts = self._attempts[item]
+        given_up = attempts >= self.max_attempts
+        if given_up:
+            self._forget(item)
+            self.report.gave_up.append(item)
+        else:
+            self._queue.appendleft(item)
+        self._died(index, repr(item), error, counts_against_actor=not given_up)
+        return [Died(item, attempts, error, given_up)]
+
+    def _kill_overdue(self) -> list[Died]:
+        """Take every call past its deadline for a hung actor: drop the call, kill and replace the actor."""
+        now = time.monotonic()
+        events: list[Died] = []
+        for call, flight in list(self._calls.items()):
+            if flight.deadline > now:
+                continue
+            del self._calls[call]
+            starting = flight.item is _STARTING
+            limit = self.start_time_limit if starting else self.item_time_limit
+            error = f"no answer within its {limit:g} s time limit, so taken for hung and killed"
+            if starting:
+                self._died(flight.slot, "its start", error)
+            else:
+                events.extend(self._died_on_item(flight.slot, flight.item, error))
+        return events
 
     def _died_before(self, probe: Any) -> bool:
         """Whether the actor was already dead when its item was sent: its ``pid`` call died too."""
@@ -354,7 +404,15 @@ class ActorPool:
         slot = self._slots[index]
         self.backend.kill(slot.actor)
         slot.actor, slot.pid, slot.busy = self.make_actor(), None, True
-        self._calls[self.backend.call(slot.actor, "start", ())] = (index, _STARTING, None)
+        self._send_start(index)
+
+    def _send_start(self, index: int) -> None:
+        call = self.backend.call(self._slots[index].actor, "start", ())
+        self._calls[call] = _InFlight(index, _STARTING, None, self._deadline(self.start_time_limit))
+
+    @staticmethod
+    def _deadline(limit: float | None) -> float:
+        return math.inf if limit is None else time.monotonic() + limit
 
     def _forget(self, item: Any) -> None:
         del self._arguments[item]
@@ -388,6 +446,21 @@ def run_episodes(pool: ActorPool, workers: int, items: Sequence[Any], on_result:
             if isinstance(event, Finished) or event.given_up:
                 unfinished.discard(position[event.item])
     return pool.report
+
+
+def add_episode_time_limit_argument(parser: Any) -> None:
+    """``--episode-time-limit``, the same for every command that runs episodes on a pool."""
+    parser.add_argument("--episode-time-limit", type=float, default=DEFAULT_TIME_LIMIT_S, metavar="SECONDS",
+                        help="an episode still running after this long is taken for a hung worker, which is "
+                        "killed and replaced, and the episode runs again (a restart, counted; three in a "
+                        f"row lose the episode); 0: no limit (default {DEFAULT_TIME_LIMIT_S:.0f})")
+
+
+def episode_time_limit(seconds: float) -> float | None:
+    """The pool's ``item_time_limit`` for ``--episode-time-limit`` seconds (0: None, no limit)."""
+    if not seconds >= 0:
+        raise ConfigError(f"--episode-time-limit must be >= 0 seconds (0: no limit), got {seconds}")
+    return seconds or None
 
 
 def first_line(exc: BaseException) -> str:

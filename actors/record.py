@@ -42,7 +42,13 @@ from actors.convert import (
 )
 from actors.experts import EXPERT_TASKS, check_expert_run, make_expert
 from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS, run_episode
-from actors.pool import PoolWorker, WorkItemError
+from actors.pool import (
+    DEFAULT_TIME_LIMIT_S,
+    PoolWorker,
+    WorkItemError,
+    add_episode_time_limit_argument,
+    episode_time_limit,
+)
 from common.cli import run_cli
 from common.config import ConfigError
 from common.envs import EnvConfig, EnvError, make_env
@@ -126,10 +132,12 @@ def record(
     address: str | None = None,
     transitions_per_shard: int = 4096,
     progress: bool = True,
+    time_limit: float | None = DEFAULT_TIME_LIMIT_S,
 ) -> ConversionSummary:
     """Record ``env.task``'s expert episodes with seeds ``seed .. seed + episodes - 1`` into shards in
     ``out_dir``, rendered and controlled as ``env`` says; ``keep_failed`` also keeps the episodes whose
-    expert did not succeed (not those whose simulation crashed).
+    expert did not succeed (not those whose simulation crashed). An episode still running after
+    ``time_limit`` seconds has its worker killed and runs again.
 
     Raises ConfigError / ShardError / EnvError for bad input, before writing anything. A rerun with the
     same arguments skips the seeds already recorded.
@@ -152,7 +160,8 @@ def record(
     if todo:
         write_episodes(RecordingWorker, (plan, max_steps, success_hold, keep_failed), "record", todo, None,
                        plan, source, writer, summary, workers=workers, address=address,
-                       transitions_per_shard=transitions_per_shard, progress=progress, on_start=None)
+                       transitions_per_shard=transitions_per_shard, progress=progress, on_start=None,
+                       time_limit=time_limit)
     elif writer is not None:
         writer.close()
     summary.wall_seconds = time.perf_counter() - started
@@ -184,6 +193,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="keep unsuccessful episodes too (not crashed ones), e.g. with --max-steps the "
                         "first steps of a long plan, to check a task's path through the service in minutes; "
                         "they are not demos of success, so leave this off for training data")
+    add_episode_time_limit_argument(parser)
     parser.add_argument("--address", default=None, help="Ray cluster (default $RAY_ADDRESS, else local)")
     return parser.parse_args(argv)
 
@@ -193,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = record(env_from_arguments(args, args.task), args.out, args.episodes, seed=args.seed,
                          workers=args.workers, max_steps=args.max_steps, success_hold=args.success_hold,
-                         keep_failed=args.keep_failed, address=args.address)
+                         keep_failed=args.keep_failed, address=args.address,
+                         time_limit=episode_time_limit(args.episode_time_limit))
     except WorkItemError as exc:
         print(f"error: recording of seed {exc}; nothing kept for it, rerun to resume", file=sys.stderr)
         return 1

@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from actors.pool import add_episode_time_limit_argument, episode_time_limit
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError, from_dict, to_dict
@@ -33,6 +34,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed-base", type=int, default=200_000, help="first episode seed (default 200000)")
     parser.add_argument("--workers", type=int, default=2, help="env actors (default 2)")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="cap episode length")
+    add_episode_time_limit_argument(parser)
     parser.add_argument("--sim-device", choices=["auto", "cpu", "cuda"], default=None,
                         help="simulator device (default: the checkpoint's env setting)")
     parser.add_argument("--level-dir", help="Pinch/Write level files")
@@ -76,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--episodes, --seeds and --workers must be at least 1")
     if not 0 <= args.record_video <= args.episodes:
         raise ConfigError(f"--record-video must lie in 0..--episodes ({args.episodes})")
+    episode_time_limit(args.episode_time_limit)  # refused here, before Ray starts
     from actors.env_actor import state_dict_to_numpy
     from actors.ray_work import connect_ray
     from common.checkpoint import load_checkpoint
@@ -93,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     connect_ray(args.address, dashboard=True, log_to_driver=True)
     spec = PolicySpec.from_dict(payloads[0])
     config = EvalConfig(episodes=args.episodes, num_actors=args.workers,
-                        max_episode_steps=args.max_episode_steps)
+                        max_episode_steps=args.max_episode_steps,
+                        episode_time_limit_s=args.episode_time_limit)
     evaluator = Evaluator(config, to_dict(env), spec)
     seed_lists = [[args.seed_base + k * args.episodes + i for i in range(args.episodes)]
                   for k in range(args.seeds)]

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from actors.env_actor import ActorResources, make_eval_actor
-from actors.pool import ActorPool, Died, Finished, RayBackend, WorkersKeepDying
+from actors.pool import DEFAULT_TIME_LIMIT_S, ActorPool, Died, Finished, RayBackend, WorkersKeepDying
 from common import metrics
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import JsonlAppender
@@ -45,6 +45,9 @@ class EvalConfig:
     max_episode_steps: int | None = None
     max_actors: int | None = None
     """Grow the pool up to this many actors while the cluster has room (None: stay at num_actors)."""
+    episode_time_limit_s: float = DEFAULT_TIME_LIMIT_S
+    """An episode still running after this long is taken for a hung actor, which is killed and replaced,
+    and the seed runs again (a death like any other); 0: no limit."""
 
     def __post_init__(self):
         if self.max_actors is not None and self.max_actors < self.num_actors:
@@ -61,6 +64,9 @@ class EvalConfig:
             raise ValueError(f"max_episode_steps must be at least 1 (or unset), got {self.max_episode_steps}")
         if self.seed_base < 0:
             raise ValueError(f"seed_base must be >= 0, got {self.seed_base}")
+        if self.episode_time_limit_s < 0:
+            raise ValueError(f"episode_time_limit_s must be >= 0 (0: no limit), got "
+                             f"{self.episode_time_limit_s}")
 
     def seeds(self) -> list[int]:
         return [self.seed_base + index for index in range(self.episodes)]
@@ -100,7 +106,7 @@ class Evaluator:
             def make_actor():
                 return make_eval_actor(env_config, policy_spec, self.resources, config.max_episode_steps)
         self._pool = ActorPool(make_actor, "run_episode", max_attempts=config.max_actor_restarts + 1,
-                               backend=self.backend)
+                               backend=self.backend, item_time_limit=config.episode_time_limit_s or None)
         self._lock = threading.Lock()
         self._pending: dict[int, _Pending] = {}
         self._finished: queue.Queue[Evaluation] = queue.Queue()

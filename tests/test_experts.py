@@ -116,6 +116,8 @@ def test_failed_episodes_are_dropped_and_counted(ray_cluster, tmp_path: Path, ca
         (["--task", "PickCube-v0", "--episodes", "0", "--out", "OUT"], "--episodes must be at least 1"),
         (["--task", "PickCube-v0", "--workers", "0", "--out", "OUT"], "--workers must be at least 1"),
         (["--task", "PickCube-v0", "--max-steps", "0", "--out", "OUT"], "--max-steps must be at least 1"),
+        (["--task", "PickCube-v0", "--episode-time-limit", "-5", "--out", "OUT"],
+         "--episode-time-limit must be >= 0 seconds (0: no limit), got -5.0"),
     ],
 )
 def test_bad_arguments_give_one_line_errors(argv, message, tmp_path: Path, capsys) -> None:

@@ -160,6 +160,76 @@ def test_dispatch_runs_no_further_ahead_of_the_oldest_unfinished_item_than_asked
     assert prepared == list(range(20)) and sorted(finished) == list(range(20))
 
 
+class Hung:
+    """A call that never answers."""
+
+
+class HangingBackend(InProcessBackend):
+    """In-process actors whose calls hang where ``hangs(method, arguments)`` says so; kills are kept."""
+
+    def __init__(self, hangs):
+        self.hangs = hangs
+        self.killed = []
+
+    def call(self, actor, method, arguments):
+        return Hung() if self.hangs(method, arguments) else super().call(actor, method, arguments)
+
+    def wait(self, calls, timeout):
+        answered = [call for call in calls if not isinstance(call, Hung)]
+        if not answered:
+            time.sleep(timeout)  # a hung call: wait() gives up when its timeout is over
+        return answered[:1]
+
+    def kill(self, actor):
+        self.killed.append(actor.process)
+
+
+def hang_on(method, item, times):
+    """A ``hangs`` predicate: the first ``times`` calls of ``method`` on ``item`` (start: any) hang."""
+    left = {"count": times}
+
+    def hangs(called, arguments):
+        if called != method or (method != "start" and arguments != (item,)) or left["count"] == 0:
+            return False
+        left["count"] -= 1
+        return True
+
+    return hangs
+
+
+def run_hanging(items, hangs, workers=1, **limits):
+    crashes = Crashes()
+    backend = HangingBackend(hangs)
+    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=backend, **limits)
+    results = {}
+    report = run_episodes(pool, workers, items, results.__setitem__)
+    return results, report, backend
+
+
+def test_an_item_that_hangs_past_its_time_limit_has_its_actor_killed_and_runs_again_on_a_fresh_one():
+    results, report, backend = run_hanging([0, 1, 2], hang_on("run", 1, times=1), item_time_limit=0.05)
+    assert results == {0: 0, 1: 10, 2: 20} and not report.gave_up
+    assert report.restarts == 1 and backend.killed[0] == 1001  # the first worker, which hung on item 1
+    assert "died on 1: no answer within its 0.05 s time limit, so taken for hung" in report.crashes[0]
+
+
+def test_a_start_that_hangs_past_its_time_limit_is_a_death_and_the_replacement_does_the_work():
+    results, report, backend = run_hanging([0, 1], hang_on("start", None, times=1), start_time_limit=0.05)
+    assert results == {0: 0, 1: 10} and report.restarts == 1 and backend.killed[0] == 1001
+    assert "died on its start: no answer within its 0.05 s" in report.crashes[0]
+
+
+def test_an_item_that_hangs_on_every_attempt_is_given_up_and_the_rest_still_run():
+    results, report, _ = run_hanging([0, 1, 2], hang_on("run", 1, times=99), item_time_limit=0.05,
+                                     max_attempts=2)
+    assert results == {0: 0, 2: 20} and report.gave_up == [1] and report.restarts == 2
+
+
+def test_a_time_limit_must_be_positive_or_none():
+    with pytest.raises(ValueError, match="item_time_limit must be positive seconds or None, got 0"):
+        ActorPool(lambda: None, "run", backend=InProcessBackend(), item_time_limit=0)
+
+
 class ScriptedEvalWorker(PoolWorker):
     """An env actor without a simulator: episode ``seed`` succeeds when the seed is even."""
 

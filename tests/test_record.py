@@ -109,11 +109,24 @@ def test_keep_failed_keeps_the_cut_episode_counted_and_marked(ray_cluster, tmp_p
     assert "kept unsuccessful episode 30 (--keep-failed): no success within 8 steps" in printed
 
 
+@pytest.mark.slow
+def test_an_episode_that_overruns_its_time_limit_on_every_try_is_lost_and_reported(ray_cluster,
+                                                                                   tmp_path: Path) -> None:
+    """Eight rendered steps take far more than 0.01 s, so each try overruns as a hung simulator would:
+    its worker is killed and replaced, and after three tries the episode is lost, said so, not waited
+    on for ever; no shard claims it."""
+    summary = record_pick(tmp_path / "shards", 1, 30, max_steps=8, time_limit=0.01)
+    assert summary.lost_episodes == [30] and summary.n_converted == 0 and summary.worker_restarts == 3
+    assert all("no answer within its 0.01 s time limit" in crash for crash in summary.worker_crashes)
+    assert not (tmp_path / "shards" / MANIFEST_NAME).exists()
+
+
 @pytest.mark.parametrize(("extra", "message"), [
     (["--task", "Pinch-v0"], "no scripted expert"),
     (["--task", "PickCube-v0", "--control-mode", "pd_ee_delta_pose"], "invalid choice"),
     (["--task", "PickCube-v0", "--episodes", "0"], "--episodes must be at least 1"),
     (["--task", "PickCube-v0", "--frame", "camera"], "invalid choice"),
+    (["--task", "PickCube-v0", "--episode-time-limit", "-1"], "--episode-time-limit must be >= 0 seconds"),
 ])
 def test_bad_arguments_are_refused_and_write_nothing(extra, message, tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"

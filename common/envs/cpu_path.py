@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.atomic import write_atomically
 from common.envs.errors import EnvError
 
 CPU_PATH_VERSION = "1"
@@ -573,6 +574,36 @@ class _InProcessPool:
         return map(function, items)
 
 
+def _sdf_cache_stamp(cache: Path) -> Path:
+    return cache.with_name(f"{cache.name}.complete")
+
+
+def _size_and_time(cache: Path) -> str:
+    status = cache.stat()
+    return f"{status.st_size} {status.st_mtime_ns}"
+
+
+def _is_stamped(cache: Path) -> bool:
+    """Whether the cache file is as its last finished write left it."""
+    stamp = _sdf_cache_stamp(cache)
+    return stamp.is_file() and stamp.read_text() == _size_and_time(cache)
+
+
+def _drop_unfinished_sdf_cache(cache: Path) -> None:
+    """ManiSkill2 writes the cache in place: a start stopped during that write leaves it truncated, and
+    every later start of the task would fail to read it. A file unlike its last finished write is
+    removed, so this start builds it again."""
+    if cache.is_file() and not _is_stamped(cache):
+        print(f"[gp2e] {cache.name} is not as a finished write left it (a build was stopped while writing "
+              "it): building it again", file=sys.stderr, flush=True)
+        cache.unlink()
+
+
+def _stamp_finished_sdf_cache(cache: Path) -> None:
+    if cache.is_file() and not _is_stamped(cache):
+        write_atomically(_sdf_cache_stamp(cache), _size_and_time(cache))
+
+
 def _redirect_sdf_cache() -> None:
     """ManiSkill2 writes its SDF cache next to its own sources; keep it in our cache instead, build it
     without forking, and let one process at a time build or read it, so that env actors starting
@@ -592,14 +623,18 @@ def _redirect_sdf_cache() -> None:
     def setup_bodies_unforked(env):
         directory = sdf_cache_dir()
         directory.mkdir(parents=True, exist_ok=True)
+        cache = Path(cache_path(env))
         forking_pool = multiprocessing.Pool
         with open(directory / ".sdf-build.lock", "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
+            _drop_unfinished_sdf_cache(cache)
             multiprocessing.Pool = _InProcessPool
             try:
-                return setup_bodies(env)
+                result = setup_bodies(env)
             finally:
                 multiprocessing.Pool = forking_pool
+            _stamp_finished_sdf_cache(cache)
+            return result
 
     MPMBaseEnv.sdf_cache = property(cache_path, lambda env, _ignored: None)
     MPMBaseEnv._setup_mpm_bodies = setup_bodies_unforked

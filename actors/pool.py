@@ -18,7 +18,9 @@ queueing more buys nothing and would make a crash lose more). The fault model, t
 - A call that has not answered within its time limit (``start_time_limit`` for an actor's start,
   ``item_time_limit`` for an item; None: never) is taken for a hung actor, a deadlocked simulator or a
   forked child that never returns: the actor is killed and the death handled as any other, so the
-  item runs again on a fresh actor. Without it a hang stalls the whole job, silently, for ever.
+  item runs again on a fresh actor. Without it a hang stalls the whole job, silently, for ever. A
+  start's clock runs from when the actor is up (a ``pid`` call sent ahead of ``start`` answered), so an
+  actor waiting for the cluster to have room for it is not taken for hung.
 - A simulator that cannot be created (``start`` returns an error) is ``WorkerStartError``, and an item
   whose method raises is ``WorkItemError``: retrying cannot help either.
 
@@ -183,7 +185,7 @@ _STARTING = object()  # marks a call to an actor's start()
 @dataclass
 class _InFlight:
     """A call in flight: its actor's slot, its item (or _STARTING), the ``pid`` call sent just ahead of
-    an item's call, and when it is taken for hung (time.monotonic())."""
+    it (for a start, until it answers), and when it is taken for hung (time.monotonic())."""
 
     slot: int
     item: Any
@@ -279,19 +281,26 @@ class ActorPool:
                 self.on_start(item, pid)
 
     def collect(self, timeout: float | None = None) -> list[Finished | Died]:
-        """Wait up to ``timeout`` seconds (None: until one returns) for calls; what they gave, in order."""
+        """Wait up to ``timeout`` seconds (None: until a call returns or runs out of time) for calls; what
+        they gave, in order (possibly nothing)."""
         with self._lock:
             calls = list(self._calls)
+            # starts whose clock waits for the actor to come up: their pid call -> the start call
+            coming_up = {flight.probe: call for call, flight in self._calls.items()
+                         if flight.item is _STARTING and flight.probe is not None}
             nearest_deadline = min((flight.deadline for flight in self._calls.values()), default=math.inf)
         if not calls:
             time.sleep(timeout or 0.0)
             return []
         until_deadline = max(0.0, nearest_deadline - time.monotonic())
         wait_for = min(math.inf if timeout is None else timeout, until_deadline)
-        ready = self.backend.wait(calls, None if wait_for == math.inf else wait_for)
+        ready = self.backend.wait(calls + list(coming_up), None if wait_for == math.inf else wait_for)
         events: list[Finished | Died] = []
         with self._lock:
             for call in ready:
+                if call in coming_up:
+                    self._start_clock(coming_up[call])
+                    continue
                 flight = self._calls.pop(call)
                 if flight.item is _STARTING:
                     self._started(flight.slot, call)
@@ -356,12 +365,13 @@ class ActorPool:
         now = time.monotonic()
         events: list[Died] = []
         for call, flight in list(self._calls.items()):
-            if flight.deadline > now:
+            if flight.deadline > now or self.backend.wait([call], 0):  # answered, not yet collected
                 continue
             del self._calls[call]
             starting = flight.item is _STARTING
             limit = self.start_time_limit if starting else self.item_time_limit
-            error = f"no answer within its {limit:g} s time limit, so taken for hung and killed"
+            error = (f"no answer within its {limit:g} s time limit, so taken for hung and killed (slower "
+                     "honest work needs a higher limit)")
             if starting:
                 self._died(flight.slot, "its start", error)
             else:
@@ -396,6 +406,7 @@ class ActorPool:
         self.report.restarts += 1
         slot.deaths_in_a_row = slot.deaths_in_a_row + 1 if counts_against_actor else 0
         if slot.deaths_in_a_row >= self.max_attempts:
+            self.backend.kill(slot.actor)  # dead already, or hung: then it would hold its CPU until shutdown
             raise WorkersKeepDying(f"a worker died {slot.deaths_in_a_row} times without finishing an item "
                                    f"(limit {self.max_attempts}); last: {error}")
         self._replace(index)
@@ -407,8 +418,16 @@ class ActorPool:
         self._send_start(index)
 
     def _send_start(self, index: int) -> None:
-        call = self.backend.call(self._slots[index].actor, "start", ())
-        self._calls[call] = _InFlight(index, _STARTING, None, self._deadline(self.start_time_limit))
+        """``start``, and a ``pid`` call ahead of it whose answer starts the start's clock."""
+        actor = self._slots[index].actor
+        probe = self.backend.call(actor, "pid", ()) if self.start_time_limit is not None else None
+        call = self.backend.call(actor, "start", ())
+        self._calls[call] = _InFlight(index, _STARTING, probe, math.inf)
+
+    def _start_clock(self, call: Any) -> None:
+        flight = self._calls.get(call)
+        if flight is not None:
+            flight.probe, flight.deadline = None, self._deadline(self.start_time_limit)
 
     @staticmethod
     def _deadline(limit: float | None) -> float:
@@ -452,8 +471,8 @@ def add_episode_time_limit_argument(parser: Any) -> None:
     """``--episode-time-limit``, the same for every command that runs episodes on a pool."""
     parser.add_argument("--episode-time-limit", type=float, default=DEFAULT_TIME_LIMIT_S, metavar="SECONDS",
                         help="an episode still running after this long is taken for a hung worker, which is "
-                        "killed and replaced, and the episode runs again (a restart, counted; three in a "
-                        f"row lose the episode); 0: no limit (default {DEFAULT_TIME_LIMIT_S:.0f})")
+                        "killed and replaced, and the episode runs again (a restart, counted, like a "
+                        f"crash); 0: no limit (default {DEFAULT_TIME_LIMIT_S:.0f})")
 
 
 def episode_time_limit(seconds: float) -> float | None:

@@ -30,7 +30,7 @@ from learner.config import RunConfig, describe_keys, load_run_config
 
 logger = logging.getLogger("learner")
 RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
-                  "eval.num_actors", "eval.max_actors", "data_parallel.workers")
+                  "eval.num_actors", "eval.max_actors", "eval.episode_time_limit_s", "data_parallel.workers")
 
 
 def start_metrics_endpoint(host: str, port: int) -> str:

@@ -238,5 +238,5 @@ def test_two_envs_starting_on_an_empty_sdf_cache_build_it_once_without_forking(t
     again = subprocess.run([sys.executable, "-c", SDF_CACHE_BUILD, str(sdf_dir)], cwd=REPO,
                            capture_output=True, text=True, timeout=1800)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "FillEnv.sdf is not as a finished write left it" in again.stderr
+    assert "FillEnv.sdf cannot be read (" in again.stderr
     assert "generating cached SDF volumes" in again.stdout and cache.stat().st_size == len(complete)

@@ -168,18 +168,18 @@ def test_a_restarted_actor_that_dies_before_its_first_episode_is_counted(ray_clu
 @pytest.mark.slow
 def test_an_episode_past_its_time_limit_has_its_actor_killed_and_a_seed_that_always_overruns_fails(
         ray_cluster):
-    """A 200-step episode takes seconds, so with a 1 s limit every try overruns, as a hung simulator
+    """A 200-step episode takes seconds, so with a 0.05 s limit every try overruns, as a hung simulator
     would: the actor running it is killed (its process goes), the seed runs again on a replacement,
     and the second overrun, over max_actor_restarts = 1, fails the evaluation naming the limit."""
     spec, weights = policy_spec_and_weights()
     config = EvalConfig(episodes=1, num_actors=1, max_episode_steps=200, max_actor_restarts=1,
-                        episode_time_limit_s=1.0)
+                        episode_time_limit_s=0.05)
     evaluator = Evaluator(config, ENV_CONFIG, spec)
     try:
         first = ray_cluster.get(evaluator.actors[0].pid.remote())
         evaluator.submit(WeightsVersion(1, 1, 1), weights)
         with pytest.raises(EvaluatorError, match="died 2 times running seed 100000 .* no answer within "
-                           "its 1 s time limit, so taken for hung"):
+                           "its 0.05 s time limit, so taken for hung"):
             evaluator.wait(timeout=600)
         deadline = time.monotonic() + 300
         while first in eval_worker_pids() and time.monotonic() < deadline:

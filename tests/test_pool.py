@@ -160,69 +160,98 @@ def test_dispatch_runs_no_further_ahead_of_the_oldest_unfinished_item_than_asked
     assert prepared == list(range(20)) and sorted(finished) == list(range(20))
 
 
-class Hung:
-    """A call that never answers."""
+class Late:
+    """A call that answers ``delay`` seconds after it was made (math.inf: never)."""
+
+    def __init__(self, call, delay):
+        self.call, self.ready_at = call, time.monotonic() + delay
 
 
-class HangingBackend(InProcessBackend):
-    """In-process actors whose calls hang where ``hangs(method, arguments)`` says so; kills are kept."""
+class SlowBackend(InProcessBackend):
+    """In-process actors whose calls answer late, or never, as ``delays(method, arguments)`` says in
+    seconds (0: at once); the processes of killed actors are kept."""
 
-    def __init__(self, hangs):
-        self.hangs = hangs
+    def __init__(self, delays):
+        self.delays = delays
         self.killed = []
 
     def call(self, actor, method, arguments):
-        return Hung() if self.hangs(method, arguments) else super().call(actor, method, arguments)
+        delay = self.delays(method, arguments)
+        made = super().call(actor, method, arguments) if delay < math.inf else None
+        return Late(made, delay) if delay else made
 
     def wait(self, calls, timeout):
-        answered = [call for call in calls if not isinstance(call, Hung)]
-        if not answered:
-            time.sleep(timeout)  # a hung call: wait() gives up when its timeout is over
-        return answered[:1]
+        give_up = time.monotonic() + (math.inf if timeout is None else timeout)
+        while True:
+            now = time.monotonic()
+            answered = [call for call in calls if not isinstance(call, Late) or call.ready_at <= now]
+            if answered or now >= give_up:
+                return answered[:1]
+            time.sleep(min(0.01, give_up - now))
+
+    def result(self, call):
+        return super().result(call.call if isinstance(call, Late) else call)
 
     def kill(self, actor):
         self.killed.append(actor.process)
 
 
-def hang_on(method, item, times):
-    """A ``hangs`` predicate: the first ``times`` calls of ``method`` on ``item`` (start: any) hang."""
-    left = {"count": times}
+def late_on(methods, item, times, seconds=math.inf):
+    """A ``delays`` rule: the first ``times`` calls of each of ``methods`` on ``item`` (any, for start and
+    pid) answer ``seconds`` late."""
+    left = dict.fromkeys(methods, times)
 
-    def hangs(called, arguments):
-        if called != method or (method != "start" and arguments != (item,)) or left["count"] == 0:
-            return False
-        left["count"] -= 1
-        return True
+    def delays(method, arguments):
+        if method not in left or (method == "run" and arguments != (item,)) or left[method] == 0:
+            return 0
+        left[method] -= 1
+        return seconds
 
-    return hangs
+    return delays
 
 
-def run_hanging(items, hangs, workers=1, **limits):
+def run_slow(items, delays, workers=1, **pool_options):
     crashes = Crashes()
-    backend = HangingBackend(hangs)
-    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=backend, **limits)
+    backend = SlowBackend(delays)
+    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=backend, **pool_options)
     results = {}
     report = run_episodes(pool, workers, items, results.__setitem__)
     return results, report, backend
 
 
 def test_an_item_that_hangs_past_its_time_limit_has_its_actor_killed_and_runs_again_on_a_fresh_one():
-    results, report, backend = run_hanging([0, 1, 2], hang_on("run", 1, times=1), item_time_limit=0.05)
+    results, report, backend = run_slow([0, 1, 2], late_on(["run"], 1, times=1), item_time_limit=0.05)
     assert results == {0: 0, 1: 10, 2: 20} and not report.gave_up
     assert report.restarts == 1 and backend.killed[0] == 1001  # the first worker, which hung on item 1
     assert "died on 1: no answer within its 0.05 s time limit, so taken for hung" in report.crashes[0]
 
 
 def test_a_start_that_hangs_past_its_time_limit_is_a_death_and_the_replacement_does_the_work():
-    results, report, backend = run_hanging([0, 1], hang_on("start", None, times=1), start_time_limit=0.05)
+    results, report, backend = run_slow([0, 1], late_on(["start"], None, times=1), start_time_limit=0.05)
     assert results == {0: 0, 1: 10} and report.restarts == 1 and backend.killed[0] == 1001
     assert "died on its start: no answer within its 0.05 s" in report.crashes[0]
 
 
 def test_an_item_that_hangs_on_every_attempt_is_given_up_and_the_rest_still_run():
-    results, report, _ = run_hanging([0, 1, 2], hang_on("run", 1, times=99), item_time_limit=0.05,
-                                     max_attempts=2)
+    results, report, _ = run_slow([0, 1, 2], late_on(["run"], 1, times=99), item_time_limit=0.05,
+                                  max_attempts=2)
     assert results == {0: 0, 2: 20} and report.gave_up == [1] and report.restarts == 2
+
+
+def test_an_actor_waiting_for_room_on_the_cluster_is_not_taken_for_hung():
+    """The first actor comes up 0.3 s late (its pid call, and so its start, wait for resources): a
+    start's clock runs from then, so the 0.1 s start limit does not kill it."""
+    results, report, backend = run_slow([0, 1], late_on(["pid", "start"], None, times=1, seconds=0.3),
+                                        start_time_limit=0.1)
+    assert results == {0: 0, 1: 10} and report.restarts == 0 and not backend.killed
+
+
+def test_an_answered_call_is_not_killed_while_another_is_collected_first():
+    """Both items answer at once, but the owner is slow (on_start takes 0.1 s) and collect returns one
+    call at a time: the one not yet collected is past its 0.05 s limit, and it is a result, not a hang."""
+    results, report, _ = run_slow([0, 1], late_on([], None, times=0), workers=2, item_time_limit=0.05,
+                                  on_start=lambda item, pid: time.sleep(0.1))
+    assert results == {0: 0, 1: 10} and report.restarts == 0
 
 
 def test_a_time_limit_must_be_positive_or_none():

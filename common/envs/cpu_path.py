@@ -591,12 +591,31 @@ def _is_stamped(cache: Path) -> bool:
 
 def _drop_unfinished_sdf_cache(cache: Path) -> None:
     """ManiSkill2 writes the cache in place: a start stopped during that write leaves it truncated, and
-    every later start of the task would fail to read it. A file unlike its last finished write is
-    removed, so this start builds it again."""
-    if cache.is_file() and not _is_stamped(cache):
-        print(f"[gp2e] {cache.name} is not as a finished write left it (a build was stopped while writing "
-              "it): building it again", file=sys.stderr, flush=True)
-        cache.unlink()
+    every later start of the task would fail to read it. A file unlike its last finished write is read
+    once: one that reads to the end (written before the stamps, or copied) is stamped, any other removed,
+    so this start builds it again."""
+    if not cache.is_file() or _is_stamped(cache):
+        return
+    problem = _unreadable_sdf_cache(cache)
+    if problem is None:
+        _stamp_finished_sdf_cache(cache)
+        return
+    print(f"[gp2e] {cache.name} cannot be read ({problem}; a build stopped while writing it?): building "
+          "it again", file=sys.stderr, flush=True)
+    cache.unlink()
+
+
+def _unreadable_sdf_cache(cache: Path) -> str | None:
+    """What is wrong with the file, read as ManiSkill2 reads it next anyway (its own pickle format, in
+    our cache folder); None when nothing is."""
+    import pickle
+
+    try:
+        with open(cache, "rb") as handle:
+            content = pickle.load(handle)
+    except Exception as exc:  # noqa: BLE001 - a cut-short pickle fails in many ways; each means rebuild
+        return f"{type(exc).__name__}: {exc}"
+    return None if isinstance(content, dict) and "signature" in content else "no signature in it"
 
 
 def _stamp_finished_sdf_cache(cache: Path) -> None:

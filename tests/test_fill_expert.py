@@ -1,7 +1,7 @@
 """A whole Fill-v0 expert episode generated and converted on the real soft-body simulator (CPU path).
 
-About 7 minutes on a busy 2-core machine; one of the ``ALONGSIDE_UNITS`` (conftest.py) that run beside
-the in-order tests.
+The suite's longest test: 1,290 s in a full run on 2 cores, where it shares them with the in-order
+tests; one of the ``ALONGSIDE_UNITS`` (conftest.py) that run beside those.
 """
 
 from __future__ import annotations

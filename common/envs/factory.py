@@ -15,7 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from common.envs import cpu_path
+from common.envs import cpu_path, robot_meshes
 from common.envs.errors import EnvError
 from common.envs.observation import ObservationProcessor, ObsFrame
 
@@ -84,8 +84,10 @@ def resolve_level_dir(task: str, level_dir: str | Path | None) -> Path | None:
     return directory.resolve()
 
 
-def make_raw_env(config: EnvConfig, **overrides: Any) -> gym.Env:
-    """The ManiSkill2 env itself, on the requested simulator device, raw observations."""
+def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **overrides: Any) -> gym.Env:
+    """The ManiSkill2 env itself, on the requested simulator device, raw observations. A rigid task's
+    robot is drawn from shared-vertex meshes (``robot_meshes``: the same pictures, rendered faster)
+    unless ``shared_vertex_robot`` is False."""
     check_task(config.task)
     kwargs = dict(obs_mode=config.obs_mode, control_mode=config.control_mode, **config.env_kwargs)
     kwargs.update(overrides)
@@ -101,7 +103,12 @@ def make_raw_env(config: EnvConfig, **overrides: Any) -> gym.Env:
     quiet_headless_renderer()
     import mani_skill2.envs  # noqa: F401  (registers the env ids)
 
-    return gym.make(config.task, **kwargs)
+    if not shared_vertex_robot or config.task in SOFT_BODY_TASKS:
+        return gym.make(config.task, **kwargs)
+    with robot_meshes.shared_vertex_robots():  # ManiSkill2 loads the robot inside its constructor
+        env = gym.make(config.task, **kwargs)
+    robot_meshes.use_for(env)
+    return env
 
 
 def quiet_headless_renderer() -> None:

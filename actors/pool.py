@@ -48,6 +48,9 @@ DEFAULT_MAX_ATTEMPTS = 3
 # Far above any honest call: a whole soft-body episode recorded on 2 busy cores took about 2,000 s, a
 # start that builds ManiSkill2's SDF cache minutes. A limit only has to end a hang, not a slow episode.
 DEFAULT_TIME_LIMIT_S = 7200.0
+# The longest single wait handed to Ray, which counts its timeout in milliseconds in a C long: a limit
+# near 1e16 s would overflow it. A wait this long that returns nothing simply runs again.
+MAX_RAY_WAIT_S = 3600.0
 
 
 class PoolWorker:
@@ -112,7 +115,8 @@ class RayBackend:
         return getattr(actor, method).remote(*arguments)
 
     def wait(self, calls: list[Any], timeout: float | None) -> list[Any]:
-        ready, _ = self.ray.wait(calls, num_returns=1, timeout=timeout)
+        bounded = None if timeout is None else min(timeout, MAX_RAY_WAIT_S)
+        ready, _ = self.ray.wait(calls, num_returns=1, timeout=bounded)
         return ready
 
     def result(self, call: Any) -> Any:

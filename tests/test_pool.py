@@ -15,6 +15,7 @@ from actors.pool import (
     ActorPool,
     InProcessBackend,
     PoolWorker,
+    RayBackend,
     WorkerDied,
     WorkersKeepDying,
     WorkerStartError,
@@ -252,6 +253,13 @@ def test_an_answered_call_is_not_killed_while_another_is_collected_first():
     results, report, _ = run_slow([0, 1], late_on([], None, times=0), workers=2, item_time_limit=0.05,
                                   on_start=lambda item, pid: time.sleep(0.1))
     assert results == {0: 0, 1: 10} and report.restarts == 0
+
+
+def test_a_time_limit_too_long_for_rays_millisecond_timeout_still_waits(ray_cluster):
+    """Ray counts a wait's timeout in milliseconds in a C long: 1e16 s overflowed it before the backend
+    bounded each wait (``--episode-time-limit 1e16`` crashed the first collect)."""
+    answered = ray_cluster.put(1)
+    assert RayBackend().wait([answered], 1e16) == [answered]
 
 
 def test_a_time_limit_must_be_positive_or_none():

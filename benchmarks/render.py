@@ -23,14 +23,9 @@ os.environ.setdefault("LP_NUM_THREADS", "1")  # as in the env actors: one softwa
 
 from common.envs import EnvConfig  # noqa: E402
 from common.envs.factory import ProcessedEnv, make_raw_env  # noqa: E402
+from common.envs.robot_meshes import robot_vertex_count  # noqa: E402
 
 TASK, SEED = "PickCube-v0", 123
-
-
-def robot_vertices(env) -> int:
-    robot = env.unwrapped.agent.robot
-    return sum(shape.mesh.vertices.shape[0] for link in robot.get_links() for body in link.get_visual_bodies()
-               for shape in body.get_render_shapes())
 
 
 def play(shared: bool, actions: np.ndarray) -> dict:
@@ -55,7 +50,7 @@ def play(shared: bool, actions: np.ndarray) -> dict:
         for action in actions:
             observations.append(env.step(action)[0])
         step_seconds = (time.perf_counter() - started) / len(actions)
-        vertices = robot_vertices(env)
+        vertices = robot_vertex_count(env)
     finally:
         env.close()
     return {"camera": camera_seconds / len(actions), "step": step_seconds, "vertices": vertices,

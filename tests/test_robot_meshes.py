@@ -1,12 +1,14 @@
 """Shared-vertex robot meshes: the rule that decides which links are rebuilt, and, on the real
 simulator, that a rigid task's pictures stay the same with far fewer vertices to draw."""
 
+import threading
+
 import numpy as np
 import pytest
 
 from common.envs import EnvConfig
 from common.envs.factory import make_raw_env
-from common.envs.robot_meshes import curved_triangles, weld
+from common.envs.robot_meshes import curved_triangles, robot_vertex_count, shared_vertex_robots, weld
 
 # Two triangles of a unit square stored as ManiSkill2's files store them: three vertices each.
 SQUARE = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.float32)
@@ -34,12 +36,6 @@ def test_degenerate_triangles_do_not_count():
     assert curved_triangles(flat, UP[:3], np.arange(3, dtype=np.uint32).reshape(1, 3)) == 0
 
 
-def _robot_vertices(env) -> int:
-    robot = env.unwrapped.agent.robot
-    return sum(shape.mesh.vertices.shape[0] for link in robot.get_links() for body in link.get_visual_bodies()
-               for shape in body.get_render_shapes())
-
-
 def _episode(shared: bool) -> tuple[int, list[dict]]:
     """A reset that loads the robot again (``reconfigure``), then 8 random steps: the robot's vertex
     count and every raw point cloud (both cameras' pixels, before any downsampling)."""
@@ -48,7 +44,7 @@ def _episode(shared: bool) -> tuple[int, list[dict]]:
         observations = [env.reset(seed=7, options={"reconfigure": True})[0]]
         actions = np.random.default_rng(1).uniform(-1, 1, size=(8, 8)).astype(np.float32)
         observations += [env.step(action)[0] for action in actions]
-        return _robot_vertices(env), [observation["pointcloud"] for observation in observations]
+        return robot_vertex_count(env), [observation["pointcloud"] for observation in observations]
     finally:
         env.close()
 
@@ -66,3 +62,27 @@ def test_a_rigid_task_draws_the_robot_from_shared_vertices_with_the_same_picture
         pixels += len(before["xyzw"])
     assert moved <= 0.001 * pixels  # a pixel on a silhouette edge may fall the other way
     assert recoloured <= 0.001 * pixels
+
+
+@pytest.mark.slow
+def test_envs_without_pictures_and_other_threads_keep_the_stock_meshes():
+    """No pictures, no gain: the demo generator's obs_mode="none" env loads the stock robot; and the
+    switch is per thread, so an env another thread makes meanwhile (an in-process actor) is untouched."""
+    config = EnvConfig(task="PickCube-v0", sim_device="cpu")
+    unrendered = make_raw_env(config, obs_mode="none")
+    try:
+        assert robot_vertex_count(unrendered) == 404_784
+    finally:
+        unrendered.close()
+    made_elsewhere = {}
+
+    def make_in_another_thread() -> None:
+        env = make_raw_env(config, shared_vertex_robot=False)
+        made_elsewhere["vertices"] = robot_vertex_count(env)
+        env.close()
+
+    with shared_vertex_robots():
+        thread = threading.Thread(target=make_in_another_thread)
+        thread.start()
+        thread.join()
+    assert made_elsewhere["vertices"] == 404_784

@@ -20,6 +20,7 @@ from common.envs.errors import EnvError
 from common.envs.observation import ObservationProcessor, ObsFrame
 
 SOFT_BODY_TASKS = ("Fill-v0", "Hang-v0", "Excavate-v0", "Pour-v0", "Pinch-v0", "Write-v0")
+UNRENDERED_OBS_MODES = ("none", "state", "state_dict")  # ManiSkill2 takes no pictures in these
 CANARY_TASK = "PickCube-v0"
 TASKS = (*SOFT_BODY_TASKS, CANARY_TASK)
 LEVEL_ASSET_TASKS = {"Pinch-v0": "pinch", "Write-v0": "write"}
@@ -85,9 +86,9 @@ def resolve_level_dir(task: str, level_dir: str | Path | None) -> Path | None:
 
 
 def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **overrides: Any) -> gym.Env:
-    """The ManiSkill2 env itself, on the requested simulator device, raw observations. A rigid task's
-    robot is drawn from shared-vertex meshes (``robot_meshes``: the same pictures, rendered faster)
-    unless ``shared_vertex_robot`` is False."""
+    """The ManiSkill2 env itself, on the requested simulator device, raw observations. On the CPU path a
+    rigid task that renders draws its robot from shared-vertex meshes (``robot_meshes``: the same
+    pictures but for a few pixels, rendered faster) unless ``shared_vertex_robot`` is False."""
     check_task(config.task)
     kwargs = dict(obs_mode=config.obs_mode, control_mode=config.control_mode, **config.env_kwargs)
     kwargs.update(overrides)
@@ -103,7 +104,8 @@ def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **override
     quiet_headless_renderer()
     import mani_skill2.envs  # noqa: F401  (registers the env ids)
 
-    if not shared_vertex_robot or config.task in SOFT_BODY_TASKS:
+    if not shared_vertex_robot or config.task in SOFT_BODY_TASKS or device != "cpu" or \
+            kwargs["obs_mode"] in UNRENDERED_OBS_MODES:
         return gym.make(config.task, **kwargs)
     with robot_meshes.shared_vertex_robots():  # ManiSkill2 loads the robot inside its constructor
         env = gym.make(config.task, **kwargs)

@@ -1,31 +1,36 @@
-"""Robot visual meshes drawn with shared vertices: the same pictures, a third less rendering on a CPU.
+"""Robot visual meshes drawn with shared vertices: nearly the same pictures, a third less rendering
+on a CPU.
 
 The Panda's visual meshes (ManiSkill2's Collada files) store three vertices for every triangle, each
-carrying the triangle's own normal: 404,784 vertices for 69,711 distinct positions. On a software
-Vulkan device (lavapipe, see ``cpu_path``) vertex work is most of a picture: both PickCube-v0 cameras
-take about 75 ms with the robot drawn and under 5 ms with it hidden. Each mesh is therefore rebuilt
-with every position stored once, indexed, and drawn with flat shading, which recomputes each
-triangle's normal from the geometry: the same normal the file gave it. The pictures match the stock
-ones to float rounding (positions within 3 um, colours within 1e-3), and the two cameras take about
-48 ms (``python -m benchmarks.render``).
+carrying the triangle's own normal: 404,784 vertices, 69,729 once each shape's repeated positions are
+merged. On a software Vulkan device (lavapipe, see ``cpu_path``) vertex work is most of a picture:
+both PickCube-v0 cameras take about 65-75 ms with the robot drawn and under 5 ms with it hidden. Each
+mesh is therefore rebuilt with every position stored once, indexed, and drawn with flat shading,
+which recomputes each triangle's normal from the geometry: the normal the file gave it. The pictures
+match the stock ones but for a few pixels (9 of 294,912 over the test's episode: silhouette edges,
+and the few triangles whose file normals were not their own), and the two cameras take about 45 ms
+(``python -m benchmarks.render``).
 
 A link is rebuilt only where this holds: every shape has a plain material (values, no texture maps,
-so UVs do not matter) and its file normals are its triangles' own (at most 0.1 % of a link's triangles
-with a vertex normal more than 2.6 degrees off; the Panda's worst link has 0.04 %). Any other link keeps its
-file visuals. Only rigid tasks use this (``factory.make_raw_env``): the soft-body tasks couple robot
-visual meshes into the MPM solver (their SDF cache is keyed on the mesh bytes), and their step is
-physics, not pictures.
+so UVs do not matter) and its file normals are its triangles' own (at most 0.1 % of a link's
+triangles with a vertex normal more than 2.6 degrees off; the Panda's worst link has 0.04 %). Any
+other link keeps its file visuals. Each shape becomes a visual body of its own (the stock robot has
+one per file), which changes the visual ids in ManiSkill2's Segmentation texture; nothing here reads
+them. Only rigid tasks rendered on the CPU path use this (``factory.make_raw_env``): the soft-body
+tasks couple robot visual meshes into the MPM solver (their SDF cache is keyed on the mesh bytes),
+and their step is physics, not pictures.
 """
 
 from __future__ import annotations
 
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-POSITION_DECIMALS = 7  # positions equal to 0.1 um are one vertex; the meshes are in metres
+POSITION_DECIMALS = 7  # positions that round to the same 0.1 um grid point are one vertex (metres)
 FLAT_NORMAL_COSINE = 0.999  # a vertex normal this close to its triangle's normal is flat shading's
 MAX_CURVED_FRACTION = 0.001  # triangles allowed a vertex normal further off, per link
 MATERIAL_FIELDS = ("base_color", "specular", "roughness", "metallic", "emission", "transmission", "ior")
@@ -46,7 +51,14 @@ class SharedVertexShape:
 
 _shapes_by_urdf: dict[str, dict[str, list[SharedVertexShape]]] = {}
 _installed = False
-_wanted = False
+_wanted = threading.local()  # per thread: an env another thread makes meanwhile keeps stock meshes
+
+
+def robot_vertex_count(env) -> int:
+    """Vertices stored for the robot's visual meshes in ``env``, as the renderer holds them."""
+    robot = env.unwrapped.agent.robot
+    return sum(shape.mesh.vertices.shape[0] for link in robot.get_links() for body in link.get_visual_bodies()
+               for shape in body.get_render_shapes())
 
 
 def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +170,7 @@ def install() -> None:
     stock = BaseAgent._load_articulation
 
     def load_articulation(agent) -> None:
-        if _wanted:
+        if getattr(_wanted, "on", False):
             _load_articulation_with_shared_vertices(agent)
         else:
             stock(agent)
@@ -169,14 +181,14 @@ def install() -> None:
 
 @contextmanager
 def shared_vertex_robots():
-    """Robots loaded inside this block get shared-vertex visuals."""
-    global _wanted
+    """Robots loaded inside this block, in this thread, get shared-vertex visuals."""
     install()
-    previous, _wanted = _wanted, True
+    previous = getattr(_wanted, "on", False)
+    _wanted.on = True
     try:
         yield
     finally:
-        _wanted = previous
+        _wanted.on = previous
 
 
 def use_for(env) -> None:

@@ -58,10 +58,13 @@ def test_direct_recording_gives_the_transitions_of_generate_then_convert(recorde
         np.testing.assert_allclose(mine.action, theirs.action, atol=1e-3)
         np.testing.assert_allclose(mine.state[:, :7], theirs.state[:, :7], atol=1e-2)
         # Before the grasp the clouds are the same points (both paths draw the same subsets per seed), up
-        # to a float16 rounding step in the shards.
+        # to a float16 rounding step in the shards; colours to one 8-bit level, as the robot is flat
+        # shaded (common/envs/robot_meshes.py), from screen-space derivatives that float rounding of
+        # its pose can tip across a level (7 of 18,360 values in a CI run).
         np.testing.assert_allclose(mine.xyz[:20].astype(np.float32), theirs.xyz[:20].astype(np.float32),
                                    atol=1e-3)
-        np.testing.assert_array_equal(mine.rgb[:20], theirs.rgb[:20])
+        np.testing.assert_allclose(mine.rgb[:20].astype(np.float32), theirs.rgb[:20].astype(np.float32),
+                                   rtol=0, atol=1.5 / 255)
 
 
 @pytest.mark.slow

@@ -137,10 +137,9 @@ def _load_articulation_with_shared_vertices(agent) -> None:
     loader.fix_root_link = agent.fix_root_link
     builder = loader.load_file_as_articulation_builder(urdf_path, urdf_config)
     renderer = agent.scene.engine.renderer
-    rebuilt = set()
     for link_builder in builder.get_link_builders():
         shapes = link_shapes.get(link_builder.get_name())
-        if not shapes:
+        if shapes is None:
             continue
         link_builder.remove_all_visuals()
         for shape in shapes:
@@ -148,12 +147,11 @@ def _load_articulation_with_shared_vertices(agent) -> None:
             scale = np.array(shape.scale, np.float32)
             link_builder.add_visual_from_mesh(mesh, sapien.Pose(*shape.pose), scale,
                                               _build_material(renderer, shape.material))
-        rebuilt.add(link_builder.get_name())
     agent.robot = builder.build(agent.fix_root_link)
     assert agent.robot is not None, f"Fail to load URDF from {urdf_path}"
     agent.robot.set_name(Path(urdf_path).stem)
     for link in agent.robot.get_links():
-        if link.get_name() in rebuilt:
+        if link.get_name() in link_shapes:
             for body in link.get_visual_bodies():
                 body.shade_flat = True
     agent.robot_link_ids = [link.get_id() for link in agent.robot.get_links()]

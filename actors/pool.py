@@ -23,6 +23,8 @@ queueing more buys nothing and would make a crash lose more). The fault model, t
   actor waiting for the cluster to have room for it is not taken for hung.
 - A simulator that cannot be created (``start`` returns an error) is ``WorkerStartError``, and an item
   whose method raises is ``WorkItemError``: retrying cannot help either.
+- A failure found by a ``collect`` that also gathered results is raised by the next ``dispatch`` or
+  ``collect``, after those results were handed over: a finished item is never lost to a later death.
 
 Actors offer ``start() -> (pid, error or None)``, ``pid()`` (``PoolWorker``) and the work method.
 The pool is driven by its owner (``dispatch``, then ``collect``; it is safe to ``add`` and ``grow``
@@ -236,6 +238,7 @@ class ActorPool:
         self._lock = threading.Lock()
         self._created = time.perf_counter()
         self._first_started = False
+        self._failure: Exception | None = None
 
     @property
     def actors(self) -> list[Any]:
@@ -265,6 +268,7 @@ class ActorPool:
 
     def dispatch(self) -> None:
         """Give queued items to idle actors, in queue order."""
+        self._raise_failure()
         started = []
         with self._lock:
             for index, slot in enumerate(self._slots):
@@ -287,6 +291,7 @@ class ActorPool:
     def collect(self, timeout: float | None = None) -> list[Finished | Died]:
         """Wait up to ``timeout`` seconds (None: until a call returns or runs out of time) for calls; what
         they gave, in order (possibly nothing)."""
+        self._raise_failure()
         with self._lock:
             calls = list(self._calls)
             # starts whose clock waits for the actor to come up: their pid call -> the start call
@@ -301,17 +306,26 @@ class ActorPool:
         ready = self.backend.wait(calls + list(coming_up), None if wait_for == math.inf else wait_for)
         events: list[Finished | Died] = []
         with self._lock:
-            for call in ready:
-                if call in coming_up:
-                    self._start_clock(coming_up[call])
-                    continue
-                flight = self._calls.pop(call)
-                if flight.item is _STARTING:
-                    self._started(flight.slot, call)
-                else:
-                    events.extend(self._returned(flight.slot, flight.item, call, flight.probe))
-            events.extend(self._kill_overdue())
+            try:
+                for call in ready:
+                    if call in coming_up:
+                        self._start_clock(coming_up[call])
+                        continue
+                    flight = self._calls.pop(call)
+                    if flight.item is _STARTING:
+                        self._started(flight.slot, call)
+                    else:
+                        events.extend(self._returned(flight.slot, flight.item, call, flight.probe))
+                events.extend(self._kill_overdue())
+            except (WorkersKeepDying, WorkerStartError, WorkItemError) as exc:
+                if not events:
+                    raise
+                self._failure = exc  # raised by the next call, once these results are handed over
         return events
+
+    def _raise_failure(self) -> None:
+        if self._failure is not None:
+            raise self._failure
 
     def shutdown(self) -> None:
         with self._lock:

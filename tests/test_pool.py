@@ -255,6 +255,25 @@ def test_an_answered_call_is_not_killed_while_another_is_collected_first():
     assert results == {0: 0, 1: 10} and report.restarts == 0
 
 
+class EveryAnswerBackend(InProcessBackend):
+    """A backend whose wait returns every answered call at once, as a backend may."""
+
+    def wait(self, calls, timeout):
+        return calls
+
+
+def test_a_result_collected_with_the_death_that_fails_the_pool_is_handed_over_before_the_failure():
+    """Worker 2 dies after item 1, so one collect gathers worker 1's item 2 and worker 2's idle death, the
+    death that fails the pool (max_attempts=1). Item 2's result still reaches on_result; the failure
+    comes with the next call."""
+    crashes = Crashes(idle_after={1})
+    results = {}
+    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=EveryAnswerBackend(), max_attempts=1)
+    with pytest.raises(WorkersKeepDying, match="died 1 times while idle"):
+        run_episodes(pool, 2, [0, 1, 2, 3], results.__setitem__)
+    assert results == {0: 0, 1: 10, 2: 20}
+
+
 def test_a_time_limit_too_long_for_rays_millisecond_timeout_still_waits(ray_cluster):
     """Ray counts a wait's timeout in milliseconds in a C long: 1e16 s overflowed it before the backend
     bounded each wait (``--episode-time-limit 1e16`` crashed the first collect)."""

@@ -521,23 +521,25 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
                         restarts=pool.report.restarts, transitions=summary.n_transitions, refresh=False)
         bar.update()
 
+    stopped = True
     try:
-        report = run_episodes(pool, workers, todo, on_result, payload=payload)
-    finally:
+        run_episodes(pool, workers, todo, on_result, payload=payload)
+        stopped = False
+    finally:  # also when the pool failed or the user stopped it: every finished episode is written
         bar.close()
         pool.shutdown()
-    summary.worker_restarts = report.restarts
-    summary.startup_seconds = report.startup_seconds
-    summary.worker_crashes = list(report.crashes)
-    summary.lost_episodes = sorted(report.gave_up)
-    if writer is None:
-        return
-    for result in sorted(waiting.values(), key=lambda r: r.episode_id):  # behind a lost episode
-        write(result)
-    if summary.lost_episodes:
-        writer.flush()  # the manifest stays incomplete: a rerun converts the lost episodes
-    else:
-        writer.close()
+        report = pool.report
+        summary.worker_restarts = report.restarts
+        summary.startup_seconds = report.startup_seconds
+        summary.worker_crashes = list(report.crashes)
+        summary.lost_episodes = sorted(report.gave_up)
+        if writer is not None:
+            for result in sorted(waiting.values(), key=lambda r: r.episode_id):  # behind a lost episode
+                write(result)
+            if stopped or summary.lost_episodes:
+                writer.flush()  # the manifest stays incomplete: a rerun does what is missing
+            else:
+                writer.close()
 
 
 def add_env_arguments(parser: argparse.ArgumentParser, control_modes: tuple[str, ...] | None = None) -> None:

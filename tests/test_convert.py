@@ -135,17 +135,18 @@ def test_rerun_skips_finished_episodes(pick_demos: Path, pick_shards: Path) -> N
 @pytest.mark.slow
 def test_interrupted_conversion_resumes_where_it_stopped(pick_demos: Path, pick_shards: Path,
                                                          tmp_path: Path) -> None:
+    """Episode 0 is still in the writer's buffer (far from a full shard) when the run stops: the stop
+    writes it, so the rerun converts only episode 1."""
     def interrupt_at_episode_one(episode_id: int, pid: int) -> None:
         if episode_id == 1:
             raise RuntimeError("interrupted")
 
     out = tmp_path / "shards"
     with pytest.raises(RuntimeError, match="interrupted"):
-        convert(pick_demos, out, PICK_ENV, workers=1, progress=False, transitions_per_shard=1,
-                on_start=interrupt_at_episode_one)
+        convert(pick_demos, out, PICK_ENV, workers=1, progress=False, on_start=interrupt_at_episode_one)
     partial = open_dataset(out, allow_incomplete=True)
     assert not partial.complete and partial.episode_ids == [0]
-    summary = convert(pick_demos, out, PICK_ENV, workers=1, progress=False, transitions_per_shard=1)
+    summary = convert(pick_demos, out, PICK_ENV, workers=1, progress=False)
     assert (summary.n_skipped, summary.n_converted) == (1, 1)
     resumed, clean = open_dataset(out), open_dataset(pick_shards)
     for mine, reference in zip(resumed.episodes(), clean.episodes(), strict=True):

@@ -15,8 +15,10 @@ runs alongside, as in ManiSkill2.
 
 Episodes whose converted replay does not end in success, or whose demo holds an action outside the
 source control mode's range, are excluded, with the reason, in the manifest. Shards are written
-through ``common.data.shards`` in episode-id order, so a resumed or crash-interrupted conversion
-produces the same bytes as a clean one; a rerun skips finished episodes.
+through ``common.data.shards`` in episode-id order, so a conversion resumed after a hard kill produces
+the same bytes as a clean one; a run that stops on an error or Ctrl-C first writes every finished
+episode (then shard boundaries and order may differ from a clean run's, the transitions do not). A rerun
+skips finished episodes.
 """
 
 from __future__ import annotations
@@ -468,8 +470,8 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
     An episode still running after ``time_limit`` seconds has its worker killed and runs again.
 
     ``payload(episode_id)`` is what the method receives (the id itself without one). Episodes are
-    written in id order, whatever order the workers finish in, so an interrupted run resumes to the same
-    bytes.
+    written in id order, whatever order the workers finish in, so a run resumed after a hard kill gives
+    the same bytes; one that stops on an error writes the finished episodes behind a gap too.
     """
     import ray
     from tqdm import tqdm
@@ -488,8 +490,11 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
     bar = tqdm(total=summary.n_episodes, initial=summary.n_skipped, unit="episode",
                desc=f"{plan.env.task} -> {plan.target_mode}", disable=not progress)
 
+    writing = False  # inside write(): a stop there leaves the writer in a state not to reuse
+
     def write(result: ConvertedEpisode) -> None:
-        nonlocal writer
+        nonlocal writer, writing
+        writing = True
         if writer is None:
             meta = DatasetMeta(
                 task=plan.env.task, control_mode=plan.target_mode, obs_frame=plan.env.obs_frame,
@@ -510,6 +515,7 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
             summary.excluded[result.episode_id] = result.reason
             summary.n_excluded += 1
         summary.n_clipped_steps += result.n_clipped
+        writing = False
 
     def on_result(episode_id: int, result: ConvertedEpisode) -> None:
         nonlocal next_id
@@ -521,25 +527,35 @@ def write_episodes(worker_type: type, worker_args: tuple, method: str, todo: lis
                         restarts=pool.report.restarts, transitions=summary.n_transitions, refresh=False)
         bar.update()
 
-    stopped = True
-    try:
-        run_episodes(pool, workers, todo, on_result, payload=payload)
-        stopped = False
-    finally:  # also when the pool failed or the user stopped it: every finished episode is written
-        bar.close()
-        pool.shutdown()
+    def keep_finished(complete: bool) -> None:
         report = pool.report
         summary.worker_restarts = report.restarts
         summary.startup_seconds = report.startup_seconds
         summary.worker_crashes = list(report.crashes)
         summary.lost_episodes = sorted(report.gave_up)
-        if writer is not None:
-            for result in sorted(waiting.values(), key=lambda r: r.episode_id):  # behind a lost episode
-                write(result)
-            if stopped or summary.lost_episodes:
-                writer.flush()  # the manifest stays incomplete: a rerun does what is missing
-            else:
-                writer.close()
+        if writer is None:
+            return
+        for result in sorted(waiting.values(), key=lambda r: r.episode_id):  # behind a lost or unfinished one
+            write(result)
+        if complete and not summary.lost_episodes:
+            writer.close()
+        else:
+            writer.flush()  # the manifest stays incomplete: a rerun does what is missing
+
+    try:
+        try:
+            run_episodes(pool, workers, todo, on_result, payload=payload)
+        finally:
+            bar.close()
+            pool.shutdown()
+    except BaseException as stop:  # the pool failed, an error, Ctrl-C: keep every finished episode
+        if not writing:
+            try:
+                keep_finished(complete=False)
+            except Exception as exc:  # noqa: BLE001 - the stop's own error is the one to report
+                stop.add_note(f"the finished episodes could not all be written: {exc}")
+        raise
+    keep_finished(complete=True)
 
 
 def add_env_arguments(parser: argparse.ArgumentParser, control_modes: tuple[str, ...] | None = None) -> None:

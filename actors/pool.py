@@ -23,8 +23,10 @@ queueing more buys nothing and would make a crash lose more). The fault model, t
   actor waiting for the cluster to have room for it is not taken for hung.
 - A simulator that cannot be created (``start`` returns an error) is ``WorkerStartError``, and an item
   whose method raises is ``WorkItemError``: retrying cannot help either.
-- A failure found by a ``collect`` that also gathered results is raised by the next ``dispatch`` or
-  ``collect``, after those results were handed over: a finished item is never lost to a later death.
+- A failure found by ``collect`` first gathers the results of every other call that has already
+  answered; if there are any, they are handed over and the failure is raised by the next ``dispatch``
+  or ``collect`` (``run_episodes`` raises one still left once every item is done): a finished item is
+  not lost to another actor's death.
 
 Actors offer ``start() -> (pid, error or None)``, ``pid()`` (``PoolWorker``) and the work method.
 The pool is driven by its owner (``dispatch``, then ``collect``; it is safe to ``add`` and ``grow``
@@ -268,7 +270,7 @@ class ActorPool:
 
     def dispatch(self) -> None:
         """Give queued items to idle actors, in queue order."""
-        self._raise_failure()
+        self.raise_failure()
         started = []
         with self._lock:
             for index, slot in enumerate(self._slots):
@@ -291,7 +293,7 @@ class ActorPool:
     def collect(self, timeout: float | None = None) -> list[Finished | Died]:
         """Wait up to ``timeout`` seconds (None: until a call returns or runs out of time) for calls; what
         they gave, in order (possibly nothing)."""
-        self._raise_failure()
+        self.raise_failure()
         with self._lock:
             calls = list(self._calls)
             # starts whose clock waits for the actor to come up: their pid call -> the start call
@@ -318,14 +320,33 @@ class ActorPool:
                         events.extend(self._returned(flight.slot, flight.item, call, flight.probe))
                 events.extend(self._kill_overdue())
             except (WorkersKeepDying, WorkerStartError, WorkItemError) as exc:
+                events.extend(self._answered_results())
                 if not events:
                     raise
                 self._failure = exc  # raised by the next call, once these results are handed over
         return events
 
-    def _raise_failure(self) -> None:
+    def raise_failure(self) -> None:
+        """Raise the failure an earlier ``collect`` found after gathering results, if there was one."""
         if self._failure is not None:
             raise self._failure
+
+    def _answered_results(self) -> list[Finished]:
+        """The results of item calls that have answered but were not collected yet (the pool is failing:
+        a call that raised is left alone)."""
+        finished = []
+        for call, flight in list(self._calls.items()):
+            if flight.item is _STARTING or not self.backend.wait([call], 0):
+                continue
+            try:
+                result = self.backend.result(call)
+            except (WorkerDied, WorkItemError):
+                continue
+            del self._calls[call]
+            self._slots[flight.slot].busy = False
+            self._forget(flight.item)
+            finished.append(Finished(flight.item, result))
+        return finished
 
     def shutdown(self) -> None:
         with self._lock:
@@ -482,6 +503,7 @@ def run_episodes(pool: ActorPool, workers: int, items: Sequence[Any], on_result:
                 on_result(event.item, event.result)
             if isinstance(event, Finished) or event.given_up:
                 unfinished.discard(position[event.item])
+    pool.raise_failure()  # e.g. a replacement that could not start, found with the last result
     return pool.report
 
 

@@ -166,14 +166,17 @@ class Evaluator:
             self._pool.add((version.version, seed), (version.version, [reference], seed))
 
     def poll(self) -> list[Evaluation]:
-        """Evaluations finished since the last call (never blocks)."""
-        self._raise_failure()
+        """Evaluations finished since the last call (never blocks); a failure of the evaluator is
+        raised once those finished before it are handed over."""
         done = []
         while True:
             try:
                 done.append(self._finished.get_nowait())
             except queue.Empty:
-                return done
+                break
+        if not done:
+            self._raise_failure()
+        return done
 
     def outstanding(self) -> int:
         with self._lock:

@@ -255,23 +255,32 @@ def test_an_answered_call_is_not_killed_while_another_is_collected_first():
     assert results == {0: 0, 1: 10} and report.restarts == 0
 
 
-class EveryAnswerBackend(InProcessBackend):
-    """A backend whose wait returns every answered call at once, as a backend may."""
-
-    def wait(self, calls, timeout):
-        return calls
-
-
-def test_a_result_collected_with_the_death_that_fails_the_pool_is_handed_over_before_the_failure():
-    """Worker 2 dies after item 1, so one collect gathers worker 1's item 2 and worker 2's idle death, the
-    death that fails the pool (max_attempts=1). Item 2's result still reaches on_result; the failure
-    comes with the next call."""
-    crashes = Crashes(idle_after={1})
+def test_results_that_answered_before_the_death_that_fails_the_pool_are_handed_over_first():
+    """Worker 1 dies after item 0, so item 2's call finds it dead, a death that fails the pool
+    (max_attempts=1). Item 3 has already answered on worker 2 by then (in-process calls run when they are
+    made, and a collect takes one call): its result still reaches on_result, then the failure comes."""
+    crashes = Crashes(idle_after={0})
     results = {}
-    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=EveryAnswerBackend(), max_attempts=1)
+    pool = ActorPool(lambda: FlakyWorker(crashes), "run", backend=InProcessBackend(), max_attempts=1)
     with pytest.raises(WorkersKeepDying, match="died 1 times while idle"):
         run_episodes(pool, 2, [0, 1, 2, 3], results.__setitem__)
-    assert results == {0: 0, 1: 10, 2: 20}
+    assert results == {0: 0, 1: 10, 3: 30}
+
+
+def test_a_failure_found_with_the_last_result_is_still_raised():
+    """Item 1 kills its only attempt on worker 1, whose replacement cannot create its simulator. The
+    collect that finds that also gathers item 0, the last one, from worker 2: run_episodes hands item 0
+    over, then raises."""
+    crashes = Crashes(items={1: 1})
+    results = {}
+
+    def make_worker():
+        return FlakyWorker(crashes, start_error="Vulkan: no device" if crashes.created >= 2 else None)
+
+    pool = ActorPool(make_worker, "run", backend=InProcessBackend(), max_attempts=1)
+    with pytest.raises(WorkerStartError, match="no device"):
+        run_episodes(pool, 2, [1, 2, 0], results.__setitem__)
+    assert results == {2: 20, 0: 0} and pool.report.gave_up == [1]
 
 
 def test_a_time_limit_too_long_for_rays_millisecond_timeout_still_waits(ray_cluster):

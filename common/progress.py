@@ -33,8 +33,11 @@ class CountProgress:
 
             self._bar = tqdm(total=total, desc=label, unit=unit, file=self.stream, dynamic_ncols=True)
 
-    def update(self, done: int) -> None:
+    def update(self, done: int, note: str = "") -> None:
+        """``done`` items so far; ``note`` (e.g. "3 succeeded") is shown beside the count."""
         if self._bar is not None:
+            if note:
+                self._bar.set_postfix_str(note, refresh=False)
             self._bar.update(done - self._bar.n)
             return
         step = max(1, self.total // 10)
@@ -43,7 +46,8 @@ class CountProgress:
         self._shown = done
         elapsed = time.perf_counter() - self.started
         eta = format_duration(elapsed / done * (self.total - done)) if done else "unknown"
-        print(f"{self.label}: {done}/{self.total} {self.unit}s, {format_duration(elapsed)} elapsed, "
+        noted = f" ({note})" if note else ""
+        print(f"{self.label}: {done}/{self.total} {self.unit}s{noted}, {format_duration(elapsed)} elapsed, "
               f"ETA {eta}", file=self.stream, flush=True)
 
     def close(self) -> None:

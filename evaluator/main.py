@@ -109,9 +109,12 @@ def main(argv: list[str] | None = None) -> int:
                 weights = state_dict_to_numpy(payload["model"])
                 evaluator.submit(WeightsVersion(job, payload["step"], payload["stage"]), weights, seeds=seeds)
         progress = CountProgress(job * args.episodes, f"[evaluator] {env.task}", "episode")
+        def show(done: int) -> None:
+            progress.update(done, f"{evaluator.successes_finished} succeeded")
+
         try:
-            finished = evaluator.wait(on_progress=progress.update)
-            progress.update(evaluator.episodes_finished)
+            finished = evaluator.wait(on_progress=show)
+            show(evaluator.episodes_finished)
         finally:
             progress.close()
     finally:

@@ -113,6 +113,7 @@ class Evaluator:
         self._failure: BaseException | None = None
         self._reported_crashes = 0
         self.episodes_finished = 0
+        self.successes_finished = 0  # of those episodes, for progress lines
         self._stop = threading.Event()
         self.grow(config.num_actors)
         self._thread = threading.Thread(target=self._run, name="evaluator", daemon=True)
@@ -259,6 +260,7 @@ class Evaluator:
         metrics.EPISODE_WALL_SECONDS.observe(result["wall_seconds"])
         with self._lock:
             self.episodes_finished += 1
+            self.successes_finished += bool(result["success"])
             job = self._pending[version]
             job.results[seed] = result
             if len(job.results) < len(job.seeds):

@@ -394,13 +394,18 @@ def test_evaluator_reports_progress_while_it_waits_and_in_a_log_at_most_every_te
     seen = []
     try:
         evaluator.submit(WeightsVersion(1, 10, 1), {})
-        evaluator.wait(timeout=60, on_progress=lambda done: (seen.append(done), progress.update(done)))
-        progress.update(evaluator.episodes_finished)
+        def show(done):
+            seen.append(done)
+            progress.update(done, f"{evaluator.successes_finished} succeeded")
+
+        evaluator.wait(timeout=60, on_progress=show)
+        show(evaluator.episodes_finished)
     finally:
         evaluator.close()
     lines = log.getvalue().splitlines()
     assert evaluator.episodes_finished == 20 and seen == sorted(seen)
-    assert 1 <= len(lines) <= 10 and lines[-1].startswith("[evaluator] PickCube-v0: 20/20 episodes")
+    assert 1 <= len(lines) <= 10
+    assert lines[-1].startswith("[evaluator] PickCube-v0: 20/20 episodes (10 succeeded), ")
 
 
 def test_an_env_actor_loads_an_older_version_when_a_rerun_seed_needs_it():

@@ -10,6 +10,7 @@ by a pool of env actors on Ray. Success is ManiSkill2's ``info["success"]`` at t
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError, from_dict, to_dict
 from common.envs import TASKS, EnvConfig
+from common.jsonl import JsonlAppender, read_jsonl
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -39,7 +41,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="simulator device (default: the checkpoint's env setting)")
     parser.add_argument("--level-dir", help="Pinch/Write level files")
     parser.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
-    parser.add_argument("--json", dest="json_out", help="also write every episode's result to this file")
+    parser.add_argument("--json", dest="json_out",
+                        help="also write every episode's result to this file; while the evaluation runs, "
+                        "finished episodes are kept beside it (FILE.episodes.jsonl), so the same command "
+                        "run again after an interruption plays only the episodes still missing")
     parser.add_argument("--label", default=None, help="row name in the table (default: the backbone)")
     parser.add_argument("--record-video", type=int, default=0, metavar="N",
                         help="also replay the first N episodes of the first seed list of each checkpoint "
@@ -70,6 +75,24 @@ def env_for(payload: dict, path: str, task: str | None, sim_device: str | None,
     return env
 
 
+def episodes_log(json_out: str) -> Path:
+    """Where the finished episodes of an evaluation writing ``json_out`` are kept until it completes."""
+    return Path(json_out + ".episodes.jsonl")
+
+
+def evaluation_key(checkpoint: str, env: EnvConfig, max_episode_steps: int | None) -> dict:
+    """What an episode's result depends on besides its seed: a kept episode is reused only when these
+    match (the checkpoint's bytes, the env, the step cap)."""
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
+    key = {"checkpoint_sha256": digest, "env": to_dict(env), "max_episode_steps": max_episode_steps}
+    return json.loads(json.dumps(key))  # as it reads back from the log (tuples become lists)
+
+
+def kept_episodes(log: Path, key: dict) -> dict[int, dict]:
+    """The results an interrupted run of the same evaluation kept in ``log``, by seed."""
+    return {record["seed"]: record["result"] for record in read_jsonl(log) if record["key"] == key}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.task is not None and args.task not in TASKS:
@@ -93,22 +116,37 @@ def main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"checkpoint {path} does not exist")
         payloads.append(load_checkpoint(path))
     env = env_for(payloads[0], args.checkpoint[0], args.task, args.sim_device, args.level_dir)
+    keys = [evaluation_key(path, env, args.max_episode_steps) for path in args.checkpoint]
+    log = episodes_log(args.json_out) if args.json_out else None
+    kept = [kept_episodes(log, key) if log is not None else {} for key in keys]
     connect_ray(args.address, dashboard=True, log_to_driver=True)
     spec = PolicySpec.from_dict(payloads[0])
     config = EvalConfig(episodes=args.episodes, num_actors=args.workers,
                         max_episode_steps=args.max_episode_steps,
                         episode_time_limit_s=args.episode_time_limit)
-    evaluator = Evaluator(config, to_dict(env), spec)
     seed_lists = [[args.seed_base + k * args.episodes + i for i in range(args.episodes)]
                   for k in range(args.seeds)]
+    reused = sum(len(set(seeds) & set(episodes)) for episodes in kept for seeds in seed_lists)
+    if reused:
+        total = len(payloads) * args.seeds * args.episodes
+        print(f"resuming: {reused} of {total} episodes were played by an interrupted run of this evaluation "
+              f"({log})", flush=True)
+    appender = JsonlAppender(log) if log is not None else None
+
+    def keep(job: int, seed: int, result: dict) -> None:
+        appender.append({"key": keys[(job - 1) // args.seeds], "seed": seed, "result": result})
+
+    evaluator = Evaluator(config, to_dict(env), spec, on_episode=keep if appender is not None else None)
     try:
         job = 0
-        for payload in payloads:
+        for index, payload in enumerate(payloads):
             for seeds in seed_lists:
                 job += 1
                 weights = state_dict_to_numpy(payload["model"])
-                evaluator.submit(WeightsVersion(job, payload["step"], payload["stage"]), weights, seeds=seeds)
+                evaluator.submit(WeightsVersion(job, payload["step"], payload["stage"]), weights, seeds=seeds,
+                                 finished=kept[index])
         progress = CountProgress(job * args.episodes, f"[evaluator] {env.task}", "episode")
+
         def show(done: int) -> None:
             progress.update(done, f"{evaluator.successes_finished} succeeded")
 
@@ -131,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table({label: {env.task: rates}}))
     if args.json_out:
         write_atomically(args.json_out, json.dumps([summary.to_dict() for summary in summaries], indent=1))
+        log.unlink(missing_ok=True)  # the evaluation is complete: its episodes are in the JSON
     if args.record_video:
         from evaluator.video import record_episodes
 

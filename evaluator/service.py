@@ -16,7 +16,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,8 +94,12 @@ class Evaluator:
 
     def __init__(self, config: EvalConfig, env_config: dict[str, Any], policy_spec: PolicySpec,
                  history_path: str | Path | None = None, *, backend: Any = None,
-                 make_actor: Callable[[], Any] | None = None):
+                 make_actor: Callable[[], Any] | None = None,
+                 on_episode: Callable[[int, int, dict[str, Any]], None] | None = None):
+        """``on_episode(version, seed, result)`` is called, from the scheduler thread, as each episode
+        finishes (``evaluator.main`` keeps them on disk, so an interrupted evaluation resumes)."""
         self.config = config
+        self.on_episode = on_episode
         self.env_config = env_config
         self.policy_spec = policy_spec
         self.history_path = Path(history_path) if history_path else None
@@ -150,21 +154,28 @@ class Evaluator:
             logger.info("evaluator grew by %d env actor(s) to %d", added, len(self.actors))
         return added
 
-    def submit(self, version: WeightsVersion, weights: dict[str, Any],
-               seeds: list[int] | None = None) -> None:
+    def submit(self, version: WeightsVersion, weights: dict[str, Any], seeds: list[int] | None = None,
+               finished: Mapping[int, dict[str, Any]] | None = None) -> None:
         """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list (or ``seeds``);
-        returns at once."""
+        returns at once. ``finished`` holds the results of seeds an interrupted run already played: only
+        the others are played, and the evaluation's summary covers all."""
         self._raise_failure()
         seeds = list(seeds) if seeds is not None else self.config.seeds()
         if not seeds or len(set(seeds)) != len(seeds):
             raise ValueError(f"an evaluation needs distinct seeds, got {seeds}")
+        known = {seed: result for seed, result in (finished or {}).items() if seed in seeds}
         reference = self.backend.share(weights)
         with self._lock:
             if version.version in self._pending:
                 raise ValueError(f"version {version.version} is already being evaluated")
-            self._pending[version.version] = _Pending(version, seeds, time.perf_counter())
+            self._pending[version.version] = _Pending(version, seeds, time.perf_counter(), dict(known))
+            self.episodes_finished += len(known)
+            self.successes_finished += sum(bool(result["success"]) for result in known.values())
+        if len(known) == len(seeds):
+            self._complete(version.version)
         for seed in seeds:
-            self._pool.add((version.version, seed), (version.version, [reference], seed))
+            if seed not in known:
+                self._pool.add((version.version, seed), (version.version, [reference], seed))
 
     def poll(self) -> list[Evaluation]:
         """Evaluations finished since the last call (never blocks); a failure of the evaluator is
@@ -263,8 +274,15 @@ class Evaluator:
             self.successes_finished += bool(result["success"])
             job = self._pending[version]
             job.results[seed] = result
-            if len(job.results) < len(job.seeds):
-                return
+            done = len(job.results) == len(job.seeds)
+        if self.on_episode is not None:
+            self.on_episode(version, seed, result)
+        if done:
+            self._complete(version)
+
+    def _complete(self, version: int) -> None:
+        with self._lock:
+            job = self._pending[version]
         summary = summarise(job)
         self._append_history(summary)
         # Queued before it leaves the pending set, so "nothing outstanding and nothing queued" (how

@@ -138,6 +138,27 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     standalone = json.loads((tmp_path / "standalone.json").read_text())
     assert [sorted(r["seed"] for r in record["results"]) for record in standalone] == [
         [200_000, 200_001], [200_002, 200_003]]
+    # An evaluation interrupted after two episodes (its kept episodes, marked by an impossible step
+    # count): the same command plays only the other two, and the JSON holds all four.
+    from common.checkpoint import load_checkpoint
+    from common.jsonl import JsonlAppender
+    from evaluator.main import env_for, episodes_log, evaluation_key
+
+    best_path = str(RunFiles(run_dir).best)
+    key = evaluation_key(best_path, env_for(load_checkpoint(best_path), best_path, None, None, None), 4)
+    resumed_json = tmp_path / "resumed.json"
+    kept = JsonlAppender(episodes_log(str(resumed_json)))
+    for result in standalone[0]["results"]:
+        kept.append({"key": key, "seed": result["seed"], "result": {**result, "steps": 999}})
+    resumed = subprocess.run(
+        [sys.executable, "-m", "evaluator.main", "--checkpoint", best_path, "--episodes", "2", "--seeds", "2",
+         "--max-episode-steps", "4", "--json", str(resumed_json)],
+        cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resuming: 2 of 4 episodes were played by an interrupted run" in resumed.stdout
+    assert [[r["steps"] for r in record["results"]] for record in json.loads(resumed_json.read_text())] == [
+        [999, 999], [r["steps"] for r in standalone[1]["results"]]]
+    assert not episodes_log(str(resumed_json)).exists()
 
     stopped_at = summary["steps"]
     extended = learner("--resume", str(run_dir), "--set", "controller.stage_two_max_steps=40")

@@ -336,6 +336,27 @@ def test_evaluator_holds_every_seed_once_per_version_and_counts_deaths_per_versi
     assert sorted(crashes.runs) == sorted(expected_runs)  # each seed once per version, plus the reruns
 
 
+def test_an_evaluation_resumed_with_finished_seeds_plays_only_the_others_and_summarises_all():
+    crashes = Crashes()
+    played = []
+    evaluator = Evaluator(EvalConfig(seed_base=10, episodes=4, num_actors=2), {"task": "PickCube-v0"}, None,
+                          backend=InProcessBackend(), make_actor=lambda: ScriptedEvalWorker(crashes),
+                          on_episode=lambda version, seed, result: played.append((version, seed)))
+    kept = {seed: {"seed": seed, "success": True, "steps": 99, "return": 1.0, "wall_seconds": 0.01,
+                   "version": 1} for seed in (11, 13)}
+    try:
+        evaluator.submit(WeightsVersion(1, 10, 1), {}, finished=kept)
+        evaluator.submit(WeightsVersion(2, 10, 1), {}, seeds=[11, 13], finished=kept)
+        summaries = {summary.version: summary for summary in evaluator.wait(timeout=60)}
+    finally:
+        evaluator.close()
+    assert sorted(crashes.runs) == sorted(played) == [(1, 10), (1, 12)]
+    assert [result["seed"] for result in summaries[1].results] == [10, 11, 12, 13]
+    assert [result["steps"] for result in summaries[1].results] == [3, 99, 3, 99]
+    assert (summaries[1].successes, summaries[2].successes) == (4, 2)  # even seeds succeed, 11 and 13 kept
+    assert (evaluator.episodes_finished, evaluator.successes_finished) == (6, 6)
+
+
 def test_evaluator_refuses_an_evaluation_without_distinct_seeds():
     evaluator = in_process_evaluator(Crashes(), episodes=2, num_actors=1)
     try:

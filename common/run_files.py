@@ -55,6 +55,12 @@ class RunFiles:
         return self.root / "eval.jsonl"
 
     @property
+    def eval_episodes_log(self) -> Path:
+        """One line per finished evaluation episode (version, seed, result), so a resumed run replays
+        only the episodes of an unfinished evaluation that were lost."""
+        return self.root / "eval_episodes.jsonl"
+
+    @property
     def controller_log(self) -> Path:
         """One line per controller decision, with the controller's state after it."""
         return self.root / "controller.jsonl"

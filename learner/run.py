@@ -46,7 +46,8 @@ class EvaluationService(Protocol):
 
     total_deaths: int
 
-    def submit(self, version: WeightsVersion, weights: dict[str, Any]) -> None: ...
+    def submit(self, version: WeightsVersion, weights: dict[str, Any],
+               finished: dict[int, dict[str, Any]] | None = None) -> None: ...
 
     def poll(self) -> list[Evaluation]: ...
 
@@ -78,11 +79,17 @@ def new_or_resumed_trainer(config: RunConfig, source, device: str, latest: Path 
 
 
 def ray_evaluator(config: RunConfig, files: RunFiles, spec: PolicySpec) -> EvaluationService:
-    """The evaluator on the Ray cluster, with its env actor pool and ``eval.jsonl``."""
+    """The evaluator on the Ray cluster, with its env actor pool, ``eval.jsonl`` and each finished
+    episode in ``eval_episodes.jsonl``."""
     from common.config import to_dict
     from evaluator.service import Evaluator
 
-    return Evaluator(config.eval, to_dict(config.env), spec, history_path=files.eval_log)
+    episodes = JsonlAppender(files.eval_episodes_log)
+
+    def keep(version: int, seed: int, result: dict[str, Any]) -> None:
+        episodes.append({"version": version, "seed": seed, "result": result})
+
+    return Evaluator(config.eval, to_dict(config.env), spec, history_path=files.eval_log, on_episode=keep)
 
 
 class Run:
@@ -176,9 +183,13 @@ class Run:
         write_atomically(self.files.train_log, "".join(json.dumps(record) + "\n" for record in kept))
 
     def resubmit_unfinished(self) -> None:
-        """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones."""
+        """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones
+        (only the episodes of theirs that had not finished)."""
         finished = {record["version"]: Evaluation.from_dict(record)
                     for record in read_jsonl(self.files.eval_log)}
+        episodes: dict[int, dict[int, dict[str, Any]]] = {}
+        for record in read_jsonl(self.files.eval_episodes_log):
+            episodes.setdefault(record["version"], {})[record["seed"]] = record["result"]
         observed = self.observed_versions()
         for version in sorted(self.state.submitted):
             if version in observed:
@@ -189,9 +200,11 @@ class Run:
                 from common.checkpoint import load_checkpoint
 
                 payload = load_checkpoint(self.files.version(version))
+                kept = episodes.get(version, {})
                 self.evaluator.submit(WeightsVersion(version, payload["step"], payload["stage"]),
-                                      self._to_numpy(payload["model"]))
-                logger.info("resubmitted version %d for evaluation", version)
+                                      self._to_numpy(payload["model"]), finished=kept)
+                logger.info("resubmitted version %d for evaluation (%d of its episodes had finished)",
+                            version, len(kept))
 
     def submit_evaluation(self, force: bool = False) -> None:
         """Hand the current weights to the evaluator; skipped (and counted) while it is backed up."""

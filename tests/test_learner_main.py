@@ -127,6 +127,12 @@ def test_end_to_end_from_scripted_demos_with_a_forced_stage_switch(tmp_path):
     assert best["policy_config"]["qvel"] == "drop" and best["metadata"]["env"]["goal_points"] == 50
     assert best["model"]["state_encoder.qvel_mask"].sum().item() == 9
     assert not torch.all(best["model"]["state_encoder.std"] == 1)
+    # Every in-run episode is also kept on its own, for a resume to replay only the lost ones.
+    evaluated = sorted((record["version"], result["seed"])
+                       for record in read_jsonl(RunFiles(run_dir).eval_log) for result in record["results"])
+    kept = sorted((record["version"], record["seed"])
+                  for record in read_jsonl(RunFiles(run_dir).eval_episodes_log))
+    assert evaluated and kept == evaluated
 
     evaluation = subprocess.run(
         [sys.executable, "-m", "evaluator.main", "--checkpoint", str(RunFiles(run_dir).best),

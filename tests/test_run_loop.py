@@ -36,14 +36,16 @@ class ScriptedEvaluator:
         self.successes = successes
         self.hold = hold
         self.submitted: list[WeightsVersion] = []
+        self.finished_before: dict[int, dict] = {}  # per version: the episodes a resumed run passed on
         self.weights: list[dict[str, np.ndarray]] = []
         self.pending: dict[int, WeightsVersion] = {}
         self.ready: list[int] = []
         self.total_deaths = 0
         self.history = JsonlAppender(files.eval_log)
 
-    def submit(self, version: WeightsVersion, weights) -> None:
+    def submit(self, version: WeightsVersion, weights, finished=None) -> None:
         assert isinstance(weights["head.action_low"], np.ndarray)
+        self.finished_before[version.version] = dict(finished or {})
         self.submitted.append(version)
         self.weights.append(weights)
         self.pending[version.version] = version
@@ -193,10 +195,15 @@ def test_resume_feeds_finished_evaluations_and_resubmits_lost_ones(tmp_path):
     run.save_state()
     run.close()
 
+    kept = JsonlAppender(run.files.eval_episodes_log)  # version 2 had played seed 1 when the run died
+    kept.append({"version": 2, "seed": 1, "result": {"seed": 1, "success": True}})
+    kept.append({"version": 1, "seed": 0, "result": {"seed": 0, "success": False}})
+
     resumed, evaluator = start(tmp_path, config_with(), resume=True)
     resumed.drop_rounds_after_checkpoint()
     resumed.resubmit_unfinished()
     assert [v.version for v in evaluator.submitted] == [2]  # lost with the evaluator: evaluated again
+    assert evaluator.finished_before[2] == {1: {"seed": 1, "success": True}}  # but not its finished seed
     resumed.observe_finished()
     assert observed(resumed) == [1, 2]
     assert resumed.state.sessions == 2

@@ -3,14 +3,14 @@
 # actors.record (one simulation per episode, in the training control mode, 2,400 points stored, the learner
 # draws 1,200 per batch), GP2E (Method III) with the canary's learning fixes and 10-action chunks, then
 # evaluator.main on unseen seeds 200000 onwards.
-# Usage: [EPISODES=20] [STEPS=3000] [EVAL_EPISODES=20] bash docs/results/run_fill_learn.sh
+# Usage: [EPISODES=16] [STEPS=3000] [EVAL_EPISODES=20] bash docs/results/run_fill_learn.sh
 # Reruns skip what is finished: the recording resumes per written shard, the training from its last
-# checkpoint.
+# checkpoint, the evaluation from the episodes evaluator.main kept.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source docs/results/lib.sh
 
-$PY -m actors.record --task Fill-v0 --episodes "${EPISODES:-20}" --seed 100 --out data/fill_learn/shards \
+$PY -m actors.record --task Fill-v0 --episodes "${EPISODES:-16}" --seed 100 --out data/fill_learn/shards \
   --workers 2 --n-points 2400 --frame ee --sim-device cpu
 
 run=runs/results/fill_learn-method_III-seed0

@@ -116,9 +116,9 @@ def main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"checkpoint {path} does not exist")
         payloads.append(load_checkpoint(path))
     env = env_for(payloads[0], args.checkpoint[0], args.task, args.sim_device, args.level_dir)
-    keys = [evaluation_key(path, env, args.max_episode_steps) for path in args.checkpoint]
     log = episodes_log(args.json_out) if args.json_out else None
-    kept = [kept_episodes(log, key) if log is not None else {} for key in keys]
+    keys = [evaluation_key(path, env, args.max_episode_steps) for path in args.checkpoint] if log else []
+    kept = [kept_episodes(log, key) for key in keys] if log else [{} for _ in args.checkpoint]
     connect_ray(args.address, dashboard=True, log_to_driver=True)
     spec = PolicySpec.from_dict(payloads[0])
     config = EvalConfig(episodes=args.episodes, num_actors=args.workers,

@@ -147,6 +147,9 @@ class Evaluation:
     actor_deaths: int
     results: list[dict[str, Any]] = field(default_factory=list)
     """The episodes (``EpisodeResult.to_dict()``), in seed-list order."""
+    reused_episodes: int = 0
+    """Episodes an interrupted run had played (resumed, not replayed): ``wall_seconds`` and
+    ``episodes_per_second`` cover only the others."""
 
     @property
     def mean_return(self) -> float | None:

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from common.atomic import write_atomically
 from common.contracts import UserError
 
 logger = logging.getLogger(__name__)
@@ -42,6 +43,11 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise JsonlError(f"{path}: line {number} is not a JSON record ({exc})") from None
     return records
+
+
+def rewrite_jsonl(path: str | Path, records: list[dict[str, Any]]) -> None:
+    """Replace a log by ``records`` in one atomic step (a crash leaves the old log or the new one)."""
+    write_atomically(path, "".join(json.dumps(record) + "\n" for record in records))
 
 
 def cut_torn_tail(path: str | Path) -> int:

@@ -18,20 +18,22 @@ def format_duration(seconds: float) -> str:
 
 
 class CountProgress:
-    """``done`` of ``total`` items (episodes, say), shown as ``label``."""
+    """``done`` of ``total`` items (episodes, say), shown as ``label``. ``initial`` items were done
+    before it started (a resumed run): they count as done, not towards the rate behind the ETA."""
 
     def __init__(self, total: int, label: str, unit: str, stream: TextIO | None = None,
-                 terminal: bool | None = None):
-        self.total, self.label, self.unit = total, label, unit
+                 terminal: bool | None = None, initial: int = 0):
+        self.total, self.label, self.unit, self.initial = total, label, unit, initial
         self.stream = stream if stream is not None else sys.stderr
         self.terminal = self.stream.isatty() if terminal is None else terminal
         self.started = time.perf_counter()
-        self._shown = 0
+        self._shown = initial
         self._bar = None
         if self.terminal:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=label, unit=unit, file=self.stream, dynamic_ncols=True)
+            self._bar = tqdm(total=total, initial=initial, desc=label, unit=unit, file=self.stream,
+                             dynamic_ncols=True)
 
     def update(self, done: int, note: str = "") -> None:
         """``done`` items so far; ``note`` (e.g. "3 succeeded") is shown beside the count."""
@@ -45,7 +47,8 @@ class CountProgress:
             return
         self._shown = done
         elapsed = time.perf_counter() - self.started
-        eta = format_duration(elapsed / done * (self.total - done)) if done else "unknown"
+        this_run = done - self.initial
+        eta = format_duration(elapsed / this_run * (self.total - done)) if this_run > 0 else "unknown"
         noted = f" ({note})" if note else ""
         print(f"{self.label}: {done}/{self.total} {self.unit}s{noted}, {format_duration(elapsed)} elapsed, "
               f"ETA {eta}", file=self.stream, flush=True)

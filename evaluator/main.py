@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                 weights = state_dict_to_numpy(payload["model"])
                 evaluator.submit(WeightsVersion(job, payload["step"], payload["stage"]), weights, seeds=seeds,
                                  finished=kept[index])
-        progress = CountProgress(job * args.episodes, f"[evaluator] {env.task}", "episode")
+        progress = CountProgress(job * args.episodes, f"[evaluator] {env.task}", "episode", initial=reused)
 
         def show(done: int) -> None:
             progress.update(done, f"{evaluator.successes_finished} succeeded")

@@ -83,6 +83,7 @@ class _Pending:
     submitted: float
     results: dict[int, dict[str, Any]] = field(default_factory=dict)
     deaths: int = 0
+    reused: int = 0
 
 
 class Evaluator:
@@ -168,7 +169,8 @@ class Evaluator:
         with self._lock:
             if version.version in self._pending:
                 raise ValueError(f"version {version.version} is already being evaluated")
-            self._pending[version.version] = _Pending(version, seeds, time.perf_counter(), dict(known))
+            self._pending[version.version] = _Pending(version, seeds, time.perf_counter(), dict(known),
+                                                      reused=len(known))
             self.episodes_finished += len(known)
             self.successes_finished += sum(bool(result["success"]) for result in known.values())
         if len(known) == len(seeds):
@@ -302,10 +304,11 @@ def summarise(job: _Pending) -> Evaluation:
     successes = sum(bool(result["success"]) for result in results)
     low, high = wilson_interval(successes, len(results))
     wall = time.perf_counter() - job.submitted
+    played = len(results) - job.reused
     return Evaluation(
         version=job.weights.version, step=job.weights.step, stage=job.weights.stage, successes=successes,
         episodes=len(results),
         success_rate=successes / len(results), ci_low=low, ci_high=high, wall_seconds=wall,
-        episodes_per_second=len(results) / wall if wall > 0 else 0.0, actor_deaths=job.deaths,
-        results=results,
+        episodes_per_second=played / wall if wall > 0 else 0.0, actor_deaths=job.deaths,
+        results=results, reused_episodes=job.reused,
     )

@@ -32,7 +32,7 @@ from typing import Any, Protocol
 from common.atomic import sweep_temp_files, write_atomically
 from common.config import ConfigError
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
-from common.jsonl import JsonlAppender, read_jsonl
+from common.jsonl import JsonlAppender, read_jsonl, rewrite_jsonl
 from common.run_files import RunFiles, RunState
 from learner.config import RunConfig
 from learner.controller import Controller, Decision
@@ -180,15 +180,19 @@ class Run:
     def drop_rounds_after_checkpoint(self) -> None:
         """Rounds logged after the last checkpoint are trained again on resume: drop their records."""
         kept = [record for record in read_jsonl(self.files.train_log) if record["step"] <= self.trainer.step]
-        write_atomically(self.files.train_log, "".join(json.dumps(record) + "\n" for record in kept))
+        rewrite_jsonl(self.files.train_log, kept)
 
     def resubmit_unfinished(self) -> None:
         """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones
-        (only the episodes of theirs that had not finished)."""
+        (only the episodes of theirs that had not finished). The episode log keeps only the episodes of
+        unfinished evaluations (a finished one has them in ``eval.jsonl``), so it does not grow per run."""
         finished = {record["version"]: Evaluation.from_dict(record)
                     for record in read_jsonl(self.files.eval_log)}
+        unfinished = [record for record in read_jsonl(self.files.eval_episodes_log)
+                      if record["version"] not in finished]
+        rewrite_jsonl(self.files.eval_episodes_log, unfinished)
         episodes: dict[int, dict[int, dict[str, Any]]] = {}
-        for record in read_jsonl(self.files.eval_episodes_log):
+        for record in unfinished:
             episodes.setdefault(record["version"], {})[record["seed"]] = record["result"]
         observed = self.observed_versions()
         for version in sorted(self.state.submitted):

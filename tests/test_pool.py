@@ -355,6 +355,8 @@ def test_an_evaluation_resumed_with_finished_seeds_plays_only_the_others_and_sum
     assert [result["steps"] for result in summaries[1].results] == [3, 99, 3, 99]
     assert (summaries[1].successes, summaries[2].successes) == (4, 2)  # even seeds succeed, 11 and 13 kept
     assert (evaluator.episodes_finished, evaluator.successes_finished) == (6, 6)
+    assert (summaries[1].reused_episodes, summaries[2].reused_episodes) == (2, 2)
+    assert summaries[2].episodes_per_second == 0.0  # nothing was played: no rate to claim
 
 
 def test_evaluator_refuses_an_evaluation_without_distinct_seeds():
@@ -427,6 +429,20 @@ def test_evaluator_reports_progress_while_it_waits_and_in_a_log_at_most_every_te
     assert evaluator.episodes_finished == 20 and seen == sorted(seen)
     assert 1 <= len(lines) <= 10
     assert lines[-1].startswith("[evaluator] PickCube-v0: 20/20 episodes (10 succeeded), ")
+
+
+def test_a_resumed_progress_counts_earlier_items_as_done_but_not_towards_the_eta(monkeypatch):
+    from io import StringIO
+
+    from common import progress as progress_module
+
+    clock = iter([100.0, 110.0])  # started, then 10 s later
+    monkeypatch.setattr(progress_module.time, "perf_counter", lambda: next(clock))
+    log = StringIO()
+    progress = progress_module.CountProgress(10, "[evaluator] Fill-v0", "episode", stream=log, terminal=False,
+                                             initial=8)
+    progress.update(9)
+    assert log.getvalue().startswith("[evaluator] Fill-v0: 9/10 episodes, 0:10 elapsed, ETA 0:10")
 
 
 def test_an_env_actor_loads_an_older_version_when_a_rerun_seed_needs_it():

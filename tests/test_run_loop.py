@@ -207,6 +207,8 @@ def test_resume_feeds_finished_evaluations_and_resubmits_lost_ones(tmp_path):
     resumed.observe_finished()
     assert observed(resumed) == [1, 2]
     assert resumed.state.sessions == 2
+    assert read_jsonl(resumed.files.eval_episodes_log) == [  # version 1's episode is in eval.jsonl: dropped
+        {"version": 2, "seed": 1, "result": {"seed": 1, "success": True}}]
 
 
 def test_resume_redoes_a_switch_that_a_kill_interrupted(tmp_path):

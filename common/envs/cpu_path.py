@@ -11,7 +11,8 @@ installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements b
 * Python side, patched at run time: kernel cache and core library in our cache, kernels compiled as
   inlined functions (2.7x faster), the ``alloc_host`` ctypes fix, ManiSkill2's hard-coded ``"cuda"``
   sent to the CPU, particles uploaded to the renderer through SAPIEN's attribute API instead of a
-  CUDA-Vulkan shared buffer, and Pinch's CUDA-only Chamfer distance replaced by a KD-tree.
+  CUDA-Vulkan shared buffer, Pinch's CUDA-only Chamfer distance replaced by a KD-tree, and the MPM
+  grid kernels launched only over the grid's occupied x-slabs (``mpm_grid``, Fill: 3x less per step).
 
 On either device the SDF cache lives in our cache and is built in-process, one process at a time.
 
@@ -485,8 +486,11 @@ def _patch_mpm_envs(warp: types.ModuleType) -> None:
         pour_env,
         write_env,
     )
+    from warp_maniskill.mpm import mpm_simulator
     from warp_maniskill.mpm.mpm_model import MPMModelBuilder
     from warp_maniskill.mpm.mpm_simulator import Simulator
+
+    from common.envs.mpm_grid import trim_grid_launches
 
     class CpuSimulator(Simulator):
         def __init__(self, device="cpu"):
@@ -504,6 +508,7 @@ def _patch_mpm_envs(warp: types.ModuleType) -> None:
             module.MPMSimulator = CpuSimulator
         if hasattr(module, "MPMModelBuilder"):
             module.MPMModelBuilder = CpuModelBuilder
+    trim_grid_launches(mpm_simulator, warp)
     base_env.dll = str(warp_core_library())
     pinch_env.compute_chamfer_distance = _chamfer_distance_kdtree
 

@@ -1,4 +1,4 @@
-"""Seconds per soft-body step with the MPM grid kernels launched over the occupied x-slabs only
+"""Seconds per soft-body step with the MPM grid kernels launched over the cells the particles reach
 (``common/envs/mpm_grid.py``) against the full grid, side by side in one process.
 
 One env is made; each round plays the same seeded episode prefix with a fixed sequence of random
@@ -97,7 +97,7 @@ def compare(args: argparse.Namespace, level_dir: str | None) -> None:
     finally:
         launch.enabled = True
         env.close()
-    for trimmed, name in ((False, "full grid"), (True, "occupied slabs")):
+    for trimmed, name in ((False, "full grid"), (True, "reached cells")):
         print(f"{args.task} {name:>14}: {best[trimmed]['step']:.3f} s/step, of which grid kernels "
               f"{best[trimmed]['grid']:.3f} s")
     print(f"ratio full / trimmed: {best[False]['step'] / best[True]['step']:.2f}x per step, "

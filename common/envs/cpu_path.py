@@ -12,7 +12,8 @@ installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements b
   inlined functions (2.7x faster), the ``alloc_host`` ctypes fix, ManiSkill2's hard-coded ``"cuda"``
   sent to the CPU, particles uploaded to the renderer through SAPIEN's attribute API instead of a
   CUDA-Vulkan shared buffer, Pinch's CUDA-only Chamfer distance replaced by a KD-tree, and the MPM
-  grid kernels launched only over the grid's occupied x-slabs (``mpm_grid``, Fill: 3x less per step).
+  grid kernels launched only over the cells the particles reach (``mpm_grid``, through a launch list
+  our kernel templates add).
 
 On either device the SDF cache lives in our cache and is built in-process, one process at a time.
 
@@ -421,15 +422,79 @@ def _inline_cpu_templates(codegen: types.ModuleType) -> None:
     ).replace("void {name}_cpu_kernel_backward(", f"{INLINE} void {{name}}_cpu_kernel_backward(")
 
 
+LAUNCH_LIST_HEADER = """
+// gp2e: while a launch list is set, a forward launch runs only its thread indices, in its order
+static const int* gp2e_launch_tids = nullptr;
+static int gp2e_launch_tid_count = 0;
+
+extern "C" WP_API void gp2e_set_launch_tids(const int* tids, int count)
+{
+    gp2e_launch_tids = tids;
+    gp2e_launch_tid_count = count;
+}
+"""
+FULL_FORWARD_LOOP = """    set_launch_bounds(dim);
+
+    for (int i=0; i < dim.size; ++i)
+    {{
+        s_threadIdx = i;
+
+        {name}_cpu_kernel_forward({forward_params});
+    }}"""
+LISTED_FORWARD_LOOP = """    set_launch_bounds(dim);
+
+    if (gp2e_launch_tids)
+    {{
+        for (int k=0; k < gp2e_launch_tid_count; ++k)
+        {{
+            s_threadIdx = gp2e_launch_tids[k];
+
+            {name}_cpu_kernel_forward({forward_params});
+        }}
+        return;
+    }}
+
+    for (int i=0; i < dim.size; ++i)
+    {{
+        s_threadIdx = i;
+
+        {name}_cpu_kernel_forward({forward_params});
+    }}"""
+
+
+def _launch_list_templates(codegen: types.ModuleType) -> None:
+    """Give every CPU kernel module a launch list (``mpm_grid`` runs the grid kernels over the occupied
+    cells with it)."""
+    if "gp2e_launch_tids" in codegen.cpu_module_header:
+        return
+    if FULL_FORWARD_LOOP not in codegen.cpu_module_template:
+        raise CpuPathError("ManiSkill2's Warp generates CPU launches unlike 0.3.1's; reinstall mani-skill2 "
+                           f"0.5.3 ({SETUP_COMMAND})")
+    codegen.cpu_module_header += LAUNCH_LIST_HEADER
+    codegen.cpu_module_template = codegen.cpu_module_template.replace(FULL_FORWARD_LOOP, LISTED_FORWARD_LOOP)
+
+
+def kernel_cache_dir(codegen: types.ModuleType) -> Path:
+    """Where kernel modules built from the current templates live: Warp's cache hash covers the kernels'
+    Python source only, so a change of our templates must not find modules built from the old ones."""
+    templates = (codegen.cpu_module_header, codegen.cpu_module_template, codegen.cpu_kernel_template,
+                 codegen.cpu_function_template)
+    digest = hashlib.sha256("\0".join(templates).encode()).hexdigest()[:16]
+    return warp_cpu_dir() / f"kernels-{digest}"
+
+
 def _patch_warp(warp: types.ModuleType) -> None:
     library = warp_core_library()
     if not library.is_file():
         raise CpuPathError(f"ManiSkill2's Warp has no CPU build here yet; run {SETUP_COMMAND}")
-    warp.config.kernel_cache_dir = str(warp_cpu_dir())
+    _inline_cpu_templates(warp.codegen)
+    _launch_list_templates(warp.codegen)
+    kernels = kernel_cache_dir(warp.codegen)
+    kernels.mkdir(parents=True, exist_ok=True)
+    warp.config.kernel_cache_dir = str(kernels)
     redirect_core_library(warp, library)
     warp.build.build_dll = _compile_kernel_module
-    _serialise_kernel_builds(warp.context.Module, warp_cpu_dir())
-    _inline_cpu_templates(warp.codegen)
+    _serialise_kernel_builds(warp.context.Module, kernels)
     warp.init()
     runtime = warp.context.runtime
     core_alloc_host = runtime.core.alloc_host

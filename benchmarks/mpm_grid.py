@@ -1,13 +1,13 @@
 """Seconds per soft-body step with the MPM grid kernels launched over the cells the particles reach
 (``common/envs/mpm_grid.py``) against the full grid, side by side in one process.
 
-One env is made; each round plays the same seeded episode prefix with a fixed sequence of random
-actions, trimmed then full, and the fastest round of each counts (other jobs share this machine).
-Printed per mode: seconds per step, of which in the two grid kernels; the ratio full / trimmed; and
-whether every observation, reward and particle state matched bit for bit. This is a benchmark: it
-prints, it does not assert (``tests/test_mpm_grid.py`` checks the equality).
+For each task one env is made; each round plays the same seeded episode prefix with a fixed sequence
+of random actions, trimmed then full, and the fastest round of each counts (other jobs share this
+machine). Printed per task and mode: seconds per step, of which in the two grid kernels; the ratio
+full / trimmed; and whether every observation, reward and particle state matched bit for bit. This
+is a benchmark: it prints, it does not assert (``tests/test_mpm_grid.py`` checks the equality).
 
-    python -m benchmarks.mpm_grid [--task Fill-v0] [--steps 10] [--rounds 2]
+    python -m benchmarks.mpm_grid [--tasks Fill-v0 Hang-v0] [--steps 5] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import numpy as np
 os.environ.setdefault("LP_NUM_THREADS", "1")  # as in the env actors: one software-rendering thread each
 
 from common.envs import EnvConfig, make_env  # noqa: E402
+from common.envs.factory import SOFT_BODY_TASKS  # noqa: E402
 from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels  # noqa: E402
 from common.envs.mpm_grid import CLEAR_KERNEL, GRID_KERNELS  # noqa: E402
 
@@ -71,24 +72,33 @@ def same(first: list, second: list) -> bool:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="Fill-v0", help="a soft-body task (default Fill-v0)")
-    parser.add_argument("--steps", type=int, default=10, help="steps per episode prefix (default 10)")
+    parser.add_argument("--tasks", nargs="+", default=list(SOFT_BODY_TASKS), choices=SOFT_BODY_TASKS,
+                        help="soft-body tasks (default: all six)")
+    parser.add_argument("--steps", type=int, default=5, help="steps per episode prefix (default 5)")
     parser.add_argument("--rounds", type=int, default=2, help="rounds of both modes (default 2)")
     args = parser.parse_args(argv)
+    rows = []
     with tempfile.TemporaryDirectory() as scratch:  # Pinch-v0 and Write-v0 play a synthetic level
-        make_level = SYNTHETIC_LEVELS.get(args.task)
-        level_dir = str(make_level(Path(scratch) / "levels", count=1)) if make_level else None
-        compare(args, level_dir)
+        for task in args.tasks:
+            make_level = SYNTHETIC_LEVELS.get(task)
+            level_dir = str(make_level(Path(scratch) / task, count=1)) if make_level else None
+            rows.append((task, *compare(task, args.steps, args.rounds, level_dir)))
+    print(f"\n{'task':<12} {'full s/step':>11} {'grid s':>7} {'trimmed s/step':>14} {'grid s':>7} "
+          f"{'ratio':>6} {'bit-identical':>13}")
+    for task, full, trimmed, identical in rows:
+        print(f"{task:<12} {full['step']:>11.3f} {full['grid']:>7.3f} {trimmed['step']:>14.3f} "
+              f"{trimmed['grid']:>7.3f} {full['step'] / trimmed['step']:>5.2f}x {str(identical):>13}")
 
 
-def compare(args: argparse.Namespace, level_dir: str | None) -> None:
-    env = make_env(EnvConfig(task=args.task, sim_device="cpu", level_dir=level_dir))
+def compare(task: str, steps: int, rounds: int, level_dir: str | None) -> tuple[dict, dict, bool]:
+    """The fastest round of the full and the trimmed launches, and whether they played the same."""
+    env = make_env(EnvConfig(task=task, sim_device="cpu", level_dir=level_dir))
     launch = sys.modules["warp_maniskill.mpm.mpm_simulator"].wp.launch
-    shape = (args.steps, *env.action_space.shape)
+    shape = (steps, *env.action_space.shape)
     actions = np.random.default_rng(0).uniform(-1, 1, shape).astype(np.float32)
     best: dict[bool, dict] = {}
     try:
-        for _ in range(args.rounds):
+        for _ in range(rounds):
             for trimmed in (True, False):
                 launch.enabled = trimmed
                 result = play(env, launch, actions)
@@ -97,13 +107,7 @@ def compare(args: argparse.Namespace, level_dir: str | None) -> None:
     finally:
         launch.enabled = True
         env.close()
-    for trimmed, name in ((False, "full grid"), (True, "reached cells")):
-        print(f"{args.task} {name:>14}: {best[trimmed]['step']:.3f} s/step, of which grid kernels "
-              f"{best[trimmed]['grid']:.3f} s")
-    print(f"ratio full / trimmed: {best[False]['step'] / best[True]['step']:.2f}x per step, "
-          f"{best[False]['grid'] / max(best[True]['grid'], 1e-9):.1f}x in the grid kernels")
-    identical = same(best[True]["frames"], best[False]["frames"])
-    print(f"bit-identical observations, rewards and particles: {identical}")
+    return best[False], best[True], same(best[True]["frames"], best[False]["frames"])
 
 
 if __name__ == "__main__":

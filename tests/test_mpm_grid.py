@@ -58,6 +58,7 @@ class ListedLaunches:
     class Setter:  # a ctypes function takes argtypes; a bound method does not
         def __init__(self, module):
             self.module = module
+            self.argtypes = None
 
         def __call__(self, pointer, count):
             listed = np.ctypeslib.as_array(pointer, shape=(count,)).copy() if pointer else None

@@ -86,8 +86,9 @@ class GridTrimmedLaunch:
             state, *_, particles, bodies = inputs
             box, model = getattr(state.grid_m, self.FILLED, (None, None))
             if box is not None:
-                resets = np.arange(max(int(particles), int(bodies), 1), dtype=np.int32)
-                tids = np.union1d(resets, box_tids(box, model)).astype(np.int32)
+                resets = max(int(particles), int(bodies), 1)
+                cells = box_tids(box, model)
+                tids = np.concatenate([np.arange(resets, dtype=np.int32), cells[cells >= resets]])
         if tids is None:
             return self._launch(kernel, dim, inputs, *args, **kwargs)
         set_tids = launch_list_setter(kernel.module, kwargs.get("device", "cpu"))
@@ -102,8 +103,9 @@ def launch_list_setter(module: Any, device: str):
     """The loaded CPU kernel module's ``gp2e_set_launch_tids(tids, count)``."""
     module.load(device)
     setter = getattr(module.dll, SET_LAUNCH_TIDS)
-    setter.argtypes = [ctypes.POINTER(ctypes.c_int), ctypes.c_int]
-    setter.restype = None
+    if setter.argtypes is None:
+        setter.argtypes = [ctypes.POINTER(ctypes.c_int), ctypes.c_int]
+        setter.restype = None
     return setter
 
 

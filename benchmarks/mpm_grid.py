@@ -4,8 +4,9 @@
 For each task one env is made; each round plays the same seeded episode prefix with a fixed sequence
 of random actions, trimmed then full, and the fastest round of each counts (other jobs share this
 machine). Printed per task and mode: seconds per step, of which in the two grid kernels; the ratio
-full / trimmed; and whether every observation, reward and particle state matched bit for bit. This
-is a benchmark: it prints, it does not assert (``tests/test_mpm_grid.py`` checks the equality).
+full / trimmed; whether every observation, reward and particle state matched bit for bit; and PASS
+where both hold the target (bit-identical, never slower). This is a benchmark: it prints, it does not
+assert (``tests/test_mpm_grid.py`` checks the equality).
 
     python -m benchmarks.mpm_grid [--tasks Fill-v0 Hang-v0] [--steps 5] [--rounds 2]
 """
@@ -29,6 +30,7 @@ from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_wri
 from common.envs.mpm_grid import CLEAR_KERNEL, GRID_KERNELS  # noqa: E402
 
 SEED = 5
+TARGET_RATIO = 1.0  # never slower than the full grid
 SYNTHETIC_LEVELS = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
 
 
@@ -84,10 +86,12 @@ def main(argv: list[str] | None = None) -> None:
             level_dir = str(make_level(Path(scratch) / task, count=1)) if make_level else None
             rows.append((task, *compare(task, args.steps, args.rounds, level_dir)))
     print(f"\n{'task':<12} {'full s/step':>11} {'grid s':>7} {'trimmed s/step':>14} {'grid s':>7} "
-          f"{'ratio':>6} {'bit-identical':>13}")
+          f"{'ratio':>6} {'bit-identical':>13}  target: bit-identical, ratio >= {TARGET_RATIO}")
     for task, full, trimmed, identical in rows:
+        ratio = full["step"] / trimmed["step"]
+        verdict = "PASS" if identical and ratio >= TARGET_RATIO else "MISS"
         print(f"{task:<12} {full['step']:>11.3f} {full['grid']:>7.3f} {trimmed['step']:>14.3f} "
-              f"{trimmed['grid']:>7.3f} {full['step'] / trimmed['step']:>5.2f}x {str(identical):>13}")
+              f"{trimmed['grid']:>7.3f} {ratio:>5.2f}x {str(identical):>13}  {verdict}")
 
 
 def compare(task: str, steps: int, rounds: int, level_dir: str | None) -> tuple[dict, dict, bool]:

@@ -4,8 +4,9 @@ user runs it, one evaluation episode.
 
 The demos are recorded by ``actors.record``: one simulation gives the transitions of ``actors.generate``
 + ``actors.convert``, as ``tests/test_record.py`` checks, where the two would simulate every step twice.
-A soft-body step costs 2.5-7 s here (Hang-v0 to Pour-v0), so a whole demo per task would be 7-33 minutes
-of a busy machine; these tests run beside the rest of the suite (``ALONGSIDE_UNITS`` in conftest.py).
+A step of these three tasks costs 2-3.5 s here on a busy machine (Pour-v0 1.9 s, Hang-v0 2.0 s,
+Excavate-v0 3.5 s, ``benchmarks.mpm_grid``), so a whole demo per task would still be 5-10 minutes; these
+tests run beside the rest of the suite (``ALONGSIDE_UNITS`` in conftest.py).
 The experts' success and the conversion of each task's generated demos are measured in docs/experts.md
 and docs/results.md; a whole Fill-v0 demo's generation and conversion are tested in
 ``tests/test_fill_expert.py``. The plans of Excavate-v0 and Pour-v0 are also checked without physics.

@@ -220,7 +220,7 @@ print("forks", len(forks), "points", obs["xyz"].shape[0], flush=True)
 def test_two_envs_starting_on_an_empty_sdf_cache_build_it_once_without_forking(tmp_path):
     """ManiSkill2 builds a task's SDF cache with a forking multiprocessing.Pool; forked from a Ray
     actor's process it hung for an hour in CI. Built in-process under a lock, two envs starting at once
-    build it once and both come up; a cache file cut short is built again."""
+    build it once and both come up. It is kept as npz, never as a pickle; a damaged file is built again."""
     sdf_dir = tmp_path / "sdf"
     processes = [subprocess.Popen([sys.executable, "-c", SDF_CACHE_BUILD, str(sdf_dir)], cwd=REPO,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -230,13 +230,16 @@ def test_two_envs_starting_on_an_empty_sdf_cache_build_it_once_without_forking(t
         assert process.returncode == 0, stderr[-3000:]
         assert "forks 0 points 64" in stdout, stdout[-3000:]
     assert sum(stdout.count("generating cached SDF volumes") for stdout, _ in outputs) == 1
-    cache = sdf_dir / "FillEnv.sdf"
-    assert cache.is_file() and (sdf_dir / "FillEnv.sdf.complete").is_file()
-    # A start stopped while ManiSkill2 wrote the file leaves it truncated: the next start builds it again.
+    cache = sdf_dir / "FillEnv.sdf.npz"
+    assert sorted(path.name for path in sdf_dir.iterdir()) == [".sdf-build.lock", "FillEnv.sdf.npz"]
+    signature, volumes = cpu_path.load_sdf_cache(cache)
+    assert len(signature) == 32 and any(volume is not None for volume in volumes)
+    with np.load(cache, allow_pickle=False) as stored:  # arrays only: nothing in it needs pickle
+        assert all(stored[key].dtype != object for key in stored.files)
     complete = cache.read_bytes()
     cache.write_bytes(complete[: len(complete) // 2])
     again = subprocess.run([sys.executable, "-c", SDF_CACHE_BUILD, str(sdf_dir)], cwd=REPO,
                            capture_output=True, text=True, timeout=1800)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "FillEnv.sdf cannot be read (" in again.stderr
-    assert "generating cached SDF volumes" in again.stdout and cache.stat().st_size == len(complete)
+    assert "FillEnv.sdf.npz cannot be read (" in again.stderr
+    assert "generating cached SDF volumes" in again.stdout and cache.read_bytes() == complete

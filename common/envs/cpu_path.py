@@ -26,6 +26,7 @@ import ctypes
 import fcntl
 import functools
 import hashlib
+import io
 import os
 import shutil
 import subprocess
@@ -644,60 +645,46 @@ class _InProcessPool:
         return map(function, items)
 
 
-def _sdf_cache_stamp(cache: Path) -> Path:
-    return cache.with_name(f"{cache.name}.complete")
+def sdf_cache_file(env_class_name: str) -> Path:
+    """A task's SDF volumes, kept as npz (arrays only, read without pickle)."""
+    return sdf_cache_dir() / f"{env_class_name}.sdf.npz"
 
 
-def _size_and_time(cache: Path) -> str:
-    status = cache.stat()
-    return f"{status.st_size} {status.st_mtime_ns}"
+def save_sdf_cache(path: Path, signature: bytes, sdfs: list) -> None:
+    """Write ``sdfs`` (per coupled actor: None or ManiSkill2's dict of arrays) in one atomic step."""
+    arrays = {"signature": np.frombuffer(signature, dtype=np.uint8), "count": np.array(len(sdfs))}
+    for index, volume in enumerate(sdfs):
+        for name, value in (volume or {}).items():
+            arrays[f"{index}.{name}"] = np.asarray(value)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_atomically(path, buffer.getvalue())
 
 
-def _is_stamped(cache: Path) -> bool:
-    """Whether the cache file is as its last finished write left it."""
-    stamp = _sdf_cache_stamp(cache)
-    return stamp.is_file() and stamp.read_text() == _size_and_time(cache)
-
-
-def _drop_unfinished_sdf_cache(cache: Path) -> None:
-    """ManiSkill2 writes the cache in place: a start stopped during that write leaves it truncated, and
-    every later start of the task would fail to read it. A file unlike its last finished write is read
-    once: one that reads to the end (written before the stamps, or copied) is stamped, any other removed,
-    so this start builds it again."""
-    if not cache.is_file() or _is_stamped(cache):
-        return
-    problem = _unreadable_sdf_cache(cache)
-    if problem is None:
-        _stamp_finished_sdf_cache(cache)
-        return
-    print(f"[gp2e] {cache.name} cannot be read ({problem}; a build stopped while writing it?): building "
-          "it again", file=sys.stderr, flush=True)
-    cache.unlink()
-
-
-def _unreadable_sdf_cache(cache: Path) -> str | None:
-    """What is wrong with the file, read as ManiSkill2 reads it next anyway (its own pickle format, in
-    our cache folder); None when nothing is."""
-    import pickle
-
+def load_sdf_cache(path: Path) -> tuple[bytes, list] | None:
+    """(signature, sdfs) as ``save_sdf_cache`` wrote them; None, with a note, for a file it cannot read."""
     try:
-        with open(cache, "rb") as handle:
-            content = pickle.load(handle)
-    except Exception as exc:  # noqa: BLE001 - a cut-short pickle fails in many ways; each means rebuild
-        return f"{type(exc).__name__}: {exc}"
-    return None if isinstance(content, dict) and "signature" in content else "no signature in it"
-
-
-def _stamp_finished_sdf_cache(cache: Path) -> None:
-    if cache.is_file() and not _is_stamped(cache):
-        write_atomically(_sdf_cache_stamp(cache), _size_and_time(cache))
+        with np.load(path, allow_pickle=False) as stored:
+            sdfs: list[dict | None] = [None] * int(stored["count"])
+            for key in stored.files:
+                index, _, name = key.partition(".")
+                if name:
+                    sdfs[int(index)] = {**(sdfs[int(index)] or {}), name: stored[key]}
+            return stored["signature"].tobytes(), sdfs
+    except Exception as exc:  # noqa: BLE001 - a damaged archive fails in many ways; each means rebuild
+        print(f"[gp2e] {path.name} cannot be read ({type(exc).__name__}: {exc}): building it again",
+              file=sys.stderr, flush=True)
+        return None
 
 
 def _redirect_sdf_cache() -> None:
-    """ManiSkill2 writes its SDF cache next to its own sources; keep it in our cache instead, build it
-    without forking, and let one process at a time build or read it, so that env actors starting
-    together on a fresh machine build it once and never read each other's half-written file."""
+    """ManiSkill2 keeps its SDF cache next to its own sources as a pickle, which it reads back on every
+    start. Keep the volumes in our cache as npz instead: ManiSkill2 gets them in a pickle we write from
+    the npz into a private temporary folder (and reads nothing else), and one it builds there, in this
+    process, is saved back as npz. Build it without forking, and let one process at a time build or
+    read it, so that env actors starting together on a fresh machine build it once."""
     import multiprocessing
+    import pickle
 
     from mani_skill2.envs.mpm.base_env import MPMBaseEnv
 
@@ -705,28 +692,44 @@ def _redirect_sdf_cache() -> None:
         return
     setup_bodies = MPMBaseEnv._setup_mpm_bodies
 
-    def cache_path(env) -> str:
-        return str(sdf_cache_dir() / f"{type(env).__name__}.sdf")
-
     @functools.wraps(setup_bodies)
     def setup_bodies_unforked(env):
         directory = sdf_cache_dir()
         directory.mkdir(parents=True, exist_ok=True)
-        cache = Path(cache_path(env))
+        kept = sdf_cache_file(type(env).__name__)
         forking_pool = multiprocessing.Pool
-        with open(directory / ".sdf-build.lock", "a") as lock:
+        with open(directory / ".sdf-build.lock", "a") as lock, \
+                tempfile.TemporaryDirectory(prefix="gp2e-sdf-") as private:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            _drop_unfinished_sdf_cache(cache)
+            handed = Path(private) / "cache.sdf"
+            stored = load_sdf_cache(kept) if kept.is_file() else None
+            if stored is not None:
+                with open(handed, "wb") as handle:
+                    pickle.dump({"signature": stored[0], "sdfs": stored[1]}, handle)
+            before = _file_stamp(handed)
+            env._gp2e_sdf_pickle = str(handed)
             multiprocessing.Pool = _InProcessPool
             try:
                 result = setup_bodies(env)
             finally:
                 multiprocessing.Pool = forking_pool
-            _stamp_finished_sdf_cache(cache)
+                del env._gp2e_sdf_pickle
+            if _file_stamp(handed) != before:  # ManiSkill2 built the volumes and wrote them there
+                with open(handed, "rb") as handle:
+                    built = pickle.load(handle)  # written by this process a moment ago, in a 0700 folder
+                save_sdf_cache(kept, built["signature"], built["sdfs"])
             return result
 
-    MPMBaseEnv.sdf_cache = property(cache_path, lambda env, _ignored: None)
+    MPMBaseEnv.sdf_cache = property(lambda env: getattr(env, "_gp2e_sdf_pickle", os.devnull),
+                                    lambda env, _ignored: None)
     MPMBaseEnv._setup_mpm_bodies = setup_bodies_unforked
+
+
+def _file_stamp(path: Path) -> tuple[int, int] | None:
+    if not path.is_file():
+        return None
+    status = path.stat()
+    return status.st_size, status.st_mtime_ns
 
 
 def _activate_cpu() -> None:

@@ -202,6 +202,31 @@ def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_
     assert FakeModule(dll="loaded").load("cpu") and len(overlaps) == 3
 
 
+def test_sdf_volumes_round_trip_through_npz_and_refuse_what_would_need_pickle(tmp_path, capsys):
+    volume = {"sdf": np.arange(24, dtype=np.float32).reshape(2, 3, 4), "normal": np.ones((2, 3, 4, 3)),
+              "position": np.array([0.1, 0.2, 0.3]), "scale": np.full(3, 0.005), "dim": np.array([2, 3, 4])}
+    path = tmp_path / "FillEnv.sdf.npz"
+    cpu_path.save_sdf_cache(path, bytes(range(32)), [None, volume, None])
+    signature, volumes = cpu_path.load_sdf_cache(path)
+    assert signature == bytes(range(32)) and volumes[0] is None and volumes[2] is None
+    assert volumes[1].keys() == volume.keys()
+    for name, value in volume.items():
+        np.testing.assert_array_equal(volumes[1][name], value)
+        assert volumes[1][name].dtype == value.dtype
+    with pytest.raises(ValueError, match="not a plain array"):
+        cpu_path.save_sdf_cache(tmp_path / "ragged.sdf.npz", b"x", [{"sdf": np.array([[1], [1, 2]], object)}])
+    assert not (tmp_path / "ragged.sdf.npz").exists()
+
+    path.write_bytes(path.read_bytes()[:100])
+    assert cpu_path.load_sdf_cache(path) is None
+    assert "FillEnv.sdf.npz cannot be read (" in capsys.readouterr().err
+    torn = tmp_path / "cache.sdf"
+    torn.write_bytes(b"\x80\x04\x95")  # a pickle ManiSkill2 was writing when it failed
+    cpu_path._keep_built_sdf_cache(torn, tmp_path / "kept.sdf.npz")
+    assert "the next start builds it again" in capsys.readouterr().err
+    assert not (tmp_path / "kept.sdf.npz").exists()
+
+
 SDF_CACHE_BUILD = """
 import os, sys
 from pathlib import Path

@@ -97,6 +97,9 @@ def test_the_clearing_kernel_covers_the_last_filled_box_and_every_particle_and_b
     launch.enabled = False
     launch(kernel["grid_op_with_contact"], dim=1000, inputs=[model, state])
     assert module.launched[-1][2] is None
+    launch.enabled = True  # the grid was filled by a full launch: the next clearing covers all of it
+    launch(kernel["zero_everything"], dim=1000, inputs=clear_inputs)
+    assert module.launched[-1] == ("zero_everything", 1000, None)
 
 
 def played(env, actions, seed: int) -> list[dict[str, np.ndarray]]:

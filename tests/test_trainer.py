@@ -286,7 +286,9 @@ def test_the_weight_average_follows_its_ramped_decay_and_is_what_the_checkpoint_
     with torch.no_grad():
         errors = [torch.square(trainer.averaged(trainer.to_device(part)) - torch.from_numpy(part["action"]))
                   for part in source.validation_batches(1000)]
-    assert validation_loss == pytest.approx(torch.cat(errors).mean().item(), rel=1e-6)
+    # summed in float64 here: a float32 mean was 5.6e-6 off on one CPU, where the average and the trained
+    # weights give losses 9e-5 apart
+    assert validation_loss == pytest.approx(torch.cat(errors).double().mean().item(), rel=2e-5)
 
 
 def test_a_run_with_the_weight_average_resumes_and_reloads_exactly(source, tmp_path):

@@ -656,6 +656,8 @@ def save_sdf_cache(path: Path, signature: bytes, sdfs: list) -> None:
     for index, volume in enumerate(sdfs):
         for name, value in (volume or {}).items():
             arrays[f"{index}.{name}"] = np.asarray(value)
+            if arrays[f"{index}.{name}"].dtype == object:  # npz would pickle it, and we read without
+                raise ValueError(f"SDF volume {index}'s {name!r} is not a plain array")
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     write_atomically(path, buffer.getvalue())
@@ -710,19 +712,30 @@ def _redirect_sdf_cache() -> None:
             env._gp2e_sdf_pickle = str(handed)
             multiprocessing.Pool = _InProcessPool
             try:
-                result = setup_bodies(env)
+                return setup_bodies(env)
             finally:
                 multiprocessing.Pool = forking_pool
                 del env._gp2e_sdf_pickle
-            if _file_stamp(handed) != before:  # ManiSkill2 built the volumes and wrote them there
-                with open(handed, "rb") as handle:
-                    built = pickle.load(handle)  # written by this process a moment ago, in a 0700 folder
-                save_sdf_cache(kept, built["signature"], built["sdfs"])
-            return result
+                if _file_stamp(handed) != before:  # ManiSkill2 built the volumes and wrote them there
+                    _keep_built_sdf_cache(handed, kept)
 
     MPMBaseEnv.sdf_cache = property(lambda env: getattr(env, "_gp2e_sdf_pickle", os.devnull),
                                     lambda env, _ignored: None)
     MPMBaseEnv._setup_mpm_bodies = setup_bodies_unforked
+
+
+def _keep_built_sdf_cache(handed: Path, kept: Path) -> None:
+    """Save the volumes ManiSkill2 built into ``handed`` as our npz; a failure costs the next start a
+    rebuild, not this start."""
+    import pickle
+
+    try:
+        with open(handed, "rb") as handle:
+            built = pickle.load(handle)  # written by this process a moment ago, in a 0700 folder
+        save_sdf_cache(kept, built["signature"], built["sdfs"])
+    except Exception as exc:  # noqa: BLE001 - a write cut short by an error fails in many ways
+        print(f"[gp2e] could not keep the SDF cache in {kept} ({type(exc).__name__}: {exc}): the next "
+              "start builds it again", file=sys.stderr, flush=True)
 
 
 def _file_stamp(path: Path) -> tuple[int, int] | None:

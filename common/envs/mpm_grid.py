@@ -77,9 +77,9 @@ class GridTrimmedLaunch:
 
     def __call__(self, kernel, dim, inputs=(), *args, **kwargs):
         tids = None
-        if self.enabled and kernel.key in GRID_KERNELS:
+        if kernel.key in GRID_KERNELS:
             model, state = inputs[0], inputs[1]
-            box = reachable_box(model, state)
+            box = reachable_box(model, state) if self.enabled else None  # None: the whole grid
             setattr(state.grid_m, self.FILLED, (box, model))
             tids = box_tids(box, model) if box is not None else None
         elif self.enabled and kernel.key == CLEAR_KERNEL:

@@ -127,16 +127,24 @@ def test_an_actor_whose_constructor_fails_fails_the_evaluation_with_the_cause(ra
     assert evaluator.total_deaths == 0
 
 
-def eval_worker_pids() -> set[int]:
-    """Processes that host an EvalWorker now (Ray names them after the actor class)."""
+def eval_worker_pids(raylet: int | None = None) -> set[int]:
+    """Processes that host an EvalWorker now (Ray names them after the actor class); with ``raylet``,
+    only that raylet's workers (the other pytest worker runs env actors of its own cluster)."""
     pids = set()
     for entry in Path("/proc").iterdir():
         try:
-            if entry.name.isdigit() and (entry / "cmdline").read_bytes().startswith(b"ray::EvalWorker"):
+            if entry.name.isdigit() and (entry / "cmdline").read_bytes().startswith(b"ray::EvalWorker") \
+                    and (raylet is None or parent_pid(int(entry.name)) == raylet):
                 pids.add(int(entry.name))
         except OSError:
             continue
     return pids
+
+
+def parent_pid(pid: int) -> int:
+    """From /proc/PID/stat, whose second field (the name, in parentheses) may hold spaces."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return int(stat[stat.rindex(")") + 2:].split()[1])
 
 
 @pytest.mark.slow
@@ -150,10 +158,12 @@ def test_a_restarted_actor_that_dies_before_its_first_episode_is_counted(ray_clu
     try:
         evaluator.submit(WeightsVersion(1, 1, 1), weights)
         first = ray_cluster.get(evaluator.actors[0].pid.remote())
+        raylet = parent_pid(first)  # the replacement is started by the same raylet
         time.sleep(1.0)
         os.kill(first, signal.SIGKILL)
         deadline = time.monotonic() + 300
-        while not (replacements := eval_worker_pids() - earlier - {first}) and time.monotonic() < deadline:
+        while not (replacements := eval_worker_pids(raylet) - earlier - {first}) and \
+                time.monotonic() < deadline:
             time.sleep(0.05)
         assert replacements, "the pool did not replace the killed env actor"
         for pid in replacements:

@@ -442,7 +442,8 @@ FULL_FORWARD_LOOP = """    set_launch_bounds(dim);
 
         {name}_cpu_kernel_forward({forward_params});
     }}"""
-LISTED_FORWARD_LOOP = """    set_launch_bounds(dim);
+LISTED_FORWARD_LOOP = FULL_FORWARD_LOOP.replace("""    set_launch_bounds(dim);
+""", """    set_launch_bounds(dim);
 
     if (gp2e_launch_tids)
     {{
@@ -454,13 +455,7 @@ LISTED_FORWARD_LOOP = """    set_launch_bounds(dim);
         }}
         return;
     }}
-
-    for (int i=0; i < dim.size; ++i)
-    {{
-        s_threadIdx = i;
-
-        {name}_cpu_kernel_forward({forward_params});
-    }}"""
+""")
 
 
 def _launch_list_templates(codegen: types.ModuleType) -> None:

@@ -69,7 +69,7 @@ class GridTrimmedLaunch:
     """Stands in for ``wp.launch`` in ManiSkill2's MPM simulator module; ``enabled = False`` launches
     every kernel over its whole range again (the benchmark's and the test's reference)."""
 
-    FILLED = "_gp2e_filled_box"
+    FILLED = "_gp2e_filled_cells"
 
     def __init__(self, launch):
         self._launch = launch
@@ -80,14 +80,13 @@ class GridTrimmedLaunch:
         if kernel.key in GRID_KERNELS:
             model, state = inputs[0], inputs[1]
             box = reachable_box(model, state) if self.enabled else None  # None: the whole grid
-            setattr(state.grid_m, self.FILLED, (box, model))
             tids = box_tids(box, model) if box is not None else None
+            setattr(state.grid_m, self.FILLED, tids)  # the clearing kernel's cells next time
         elif self.enabled and kernel.key == CLEAR_KERNEL:
             state, *_, particles, bodies = inputs
-            box, model = getattr(state.grid_m, self.FILLED, (None, None))
-            if box is not None:
+            cells = getattr(state.grid_m, self.FILLED, None)
+            if cells is not None:
                 resets = max(int(particles), int(bodies), 1)
-                cells = box_tids(box, model)
                 tids = np.concatenate([np.arange(resets, dtype=np.int32), cells[cells >= resets]])
         if tids is None:
             return self._launch(kernel, dim, inputs, *args, **kwargs)

@@ -163,6 +163,9 @@ class Trainer:
             if self.device.type == "cuda":
                 os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True, warn_only=True)
+            # Deterministic mode also fills every new tensor with NaN, a guard against kernels that read
+            # memory they never wrote; ours write what they read, and the fill cost 3% of a CPU step.
+            torch.utils.deterministic.fill_uninitialized_memory = False
         if config.keep_host_memory and self.device.type == "cpu" and not keep_host_memory():
             logger.info("keep_host_memory: not a glibc process; allocations stay as they are")
         if policy_config.qvel != "keep" and not source.qvel_dims:

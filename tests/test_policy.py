@@ -11,8 +11,13 @@ import torch.nn.functional as F
 
 from common.config import ConfigError, from_dict
 from common.policy import GP2E, GP2EConfig, PointNet, PolicyConfig, TanhMeanHead, build_policy
-from common.policy.gp2e import FourierRelativeBias
-from common.policy.pointnet import point_features
+from common.policy.gp2e import (
+    PLAIN_BF16_ATTENTION_MAX_POINTS,
+    FourierRelativeBias,
+    KeysAndMaxOverPoints,
+    fused_attention,
+)
+from common.policy.pointnet import max_over_points, point_features
 
 STATE_DIM = 7
 ACTION_LOW = np.array([-1.0, -1.0, -0.01], dtype=np.float32)
@@ -113,6 +118,62 @@ def test_fourier_bias_attention_equals_explicit_eq4(config):
     torch.testing.assert_close(
         model.attention(c, p4, xyz), reference_attention(model, c, p4, closed_form), atol=1e-5, rtol=1e-4
     )
+
+
+def test_the_keys_and_max_node_has_the_gradients_of_the_two_operations():
+    p4 = torch.randn(3, 11, 7, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(4, 7, dtype=torch.float64, requires_grad=True)
+    keys, peak = KeysAndMaxOverPoints.apply(p4, weight)
+    torch.testing.assert_close(keys, p4 @ weight.t())
+    torch.testing.assert_close(peak, p4.amax(dim=1))
+    assert torch.autograd.gradcheck(KeysAndMaxOverPoints.apply, (p4, weight))
+
+
+@pytest.mark.parametrize("fusion", ["p1_p2_p3", "p2_p3_p4"])
+def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
+    """forward (one node for the keys and P4's max, Q and V in one matmul) computes Eq. 3 on
+    encode_points' G and P4, with the same gradients for every weight."""
+    torch.manual_seed(0)
+    model = GP2E(GP2EConfig(fusion=fusion))
+    batch = make_batch(2, 40)
+    def pooled_per_point_features() -> torch.Tensor:
+        g, p4 = model.encode_points(batch["xyz"], batch["rgb"])
+        return torch.cat([max_over_points(g), max_over_points(p4)], dim=-1)
+
+    gradients = []
+    for compute in (lambda: model(batch["xyz"], batch["rgb"]), pooled_per_point_features):
+        model.zero_grad()
+        output = compute()
+        output.pow(2).sum().backward()
+        gradients.append((output.detach(), [p.grad.clone() for p in model.parameters()]))
+    (fused, fused_grads), (plain, plain_grads) = gradients
+    torch.testing.assert_close(fused, plain)
+    for a, b in zip(fused_grads, plain_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("points", [PLAIN_BF16_ATTENTION_MAX_POINTS, PLAIN_BF16_ATTENTION_MAX_POINTS + 1])
+def test_bf16_attention_on_cpu_matches_float32(points, monkeypatch):
+    """Up to PLAIN_BF16_ATTENTION_MAX_POINTS the bf16 attention runs as plain matmuls and a softmax (the
+    fused kernel is not called), beyond it as the fused kernel; both agree with fp32 to bf16 precision."""
+    generator = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 2, points, 16, generator=generator) for _ in range(3))
+    expected = F.scaled_dot_product_attention(q, k, v, scale=0.25)
+    fused_calls = []
+    kernel = F.scaled_dot_product_attention
+
+    def counted_kernel(*args, **kwargs):
+        fused_calls.append(1)
+        return kernel(*args, **kwargs)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", counted_kernel)
+    leaves = [x.bfloat16().requires_grad_() for x in (q, k, v)]
+    output = fused_attention(*leaves, scale=0.25)
+    assert output.dtype == torch.bfloat16
+    assert bool(fused_calls) == (points > PLAIN_BF16_ATTENTION_MAX_POINTS)
+    torch.testing.assert_close(output.float(), expected, atol=2e-2, rtol=2e-2)
+    output.float().sum().backward()
+    assert all(torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0 for x in leaves)
 
 
 def test_mlp_bias_attention_equals_explicit_eq4_across_chunks():

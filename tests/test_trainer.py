@@ -141,6 +141,7 @@ def test_validation_loss_is_the_mse_over_held_out_episodes(source):
 
 def test_same_seed_same_weights_and_another_seed_differs(source):
     a, b, c = (Trainer(small_config(), SMALL_GP2E, source, seed=seed) for seed in (3, 3, 4))
+    assert torch.utils.deterministic.fill_uninitialized_memory is False  # costly, and not needed for this
     for trainer in (a, b, c):
         trainer.train_round()
     assert_same_training_state(a, b)

@@ -54,6 +54,12 @@ attention's cost is N^2 times that width; measured as single-thread CPU time per
 64, N = 1200) against PointNet's 0.54 s, the GP2E step was 3.1x at width 64 (d_k 32, M 16, G 64),
 2.4x at the default 48 and 2.2x at 32 (d_k 16, M 8, G 32). 48 keeps a 32-wide content match and the
 issue's target of at most 3x PointNet's step on two busy CPU cores.
+
+Speed, not semantics: in bf16 on a CPU with at most PLAIN_BF16_ATTENTION_MAX_POINTS points the
+attention runs as two matmuls and a softmax (faster there than the fused kernel; the N x N map is
+small), Q and V come from one matmul on C, and the keys and P4's max share one autograd node
+(KeysAndMaxOverPoints). Measured with ``benchmarks.train_step`` at the canary's settings (N = 256,
+batch 64, 2 threads, AVX-512 BF16), these took GP2E's bf16 step from 64 to 43 ms.
 """
 
 from __future__ import annotations
@@ -74,12 +80,19 @@ FUSED_CHANNELS = {
     "p2_p3_p4": P2_CHANNELS + P3_CHANNELS + P4_CHANNELS,
 }
 POSITION_BIAS_INIT_STD = 0.02
+# Up to this many points the plain bf16 attention beats the fused CPU kernel (forward and backward,
+# 2 threads, AVX-512 BF16): 2.8x at 128 points, 1.6x at 256; even at 512, slower beyond.
+PLAIN_BF16_ATTENTION_MAX_POINTS = 256
 
 
 def fused_attention(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """scaled_dot_product_attention with q/k or v zero-padded to one width so the fused kernels apply."""
+    """softmax(q k^T * scale + bias) v. scaled_dot_product_attention with q/k or v zero-padded to one
+    width so the fused kernels apply; in bf16 on a CPU with few points, the three plain operations."""
+    if bias is None and q.dtype == torch.bfloat16 and q.device.type == "cpu" \
+            and q.shape[-2] <= PLAIN_BF16_ATTENTION_MAX_POINTS:
+        return torch.softmax(q @ k.transpose(-1, -2) * scale, dim=-1) @ v
     qk_width, v_width = q.shape[-1], v.shape[-1]
     if qk_width < v_width:
         q = F.pad(q, (0, v_width - qk_width))
@@ -87,6 +100,50 @@ def fused_attention(
     elif v_width < qk_width:
         v = F.pad(v, (0, qk_width - v_width))
     return F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=scale)[..., :v_width]
+
+
+def compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype a matmul on ``x`` runs in: the autocast dtype where autocast is on."""
+    kind = x.device.type
+    return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else x.dtype
+
+
+class KeysAndMaxOverPoints(torch.autograd.Function):
+    """P4 -> (keys P4 W^T, max of P4 over points) in one node.
+
+    Both read P4, so autograd would sum two full-size gradients of P4, one of them the max pool's: a
+    tensor of zeros with one entry per channel. Here the keys' gradient is computed and the max's B x C
+    entries are added into it in place, which saves writing and reading two B x N x 512 tensors per step
+    (about a tenth of a bf16 training step on a CPU, where those passes are bound by memory bandwidth)."""
+
+    @staticmethod
+    def forward(ctx, p4: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        w = weight.to(compute_dtype(p4))
+        keys = p4.to(w.dtype) @ w.t()
+        if p4.is_cuda:
+            peak, index = p4.max(dim=1)
+        else:  # several times faster than max(dim=1) on CPU, like max_over_points
+            peak, index = F.adaptive_max_pool1d(p4.transpose(1, 2), 1, return_indices=True)
+            peak, index = peak.squeeze(-1), index.squeeze(-1)
+        ctx.save_for_backward(p4, w, index)
+        ctx.weight_dtype = weight.dtype
+        return keys, peak
+
+    @staticmethod
+    def backward(ctx, grad_keys: torch.Tensor, grad_peak: torch.Tensor):
+        p4, w, index = ctx.saved_tensors
+        grad_p4 = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            batch, points, channels = p4.shape
+            grad_p4 = (grad_keys.reshape(batch * points, -1).to(w.dtype) @ w).to(p4.dtype)  # one mm
+            rows = torch.arange(batch, device=p4.device).unsqueeze(1) * points + index
+            flat = rows * channels + torch.arange(channels, device=p4.device)
+            grad_p4.view(-1).index_put_((flat.flatten(),), grad_peak.to(p4.dtype).flatten(), accumulate=True)
+            grad_p4 = grad_p4.view(batch, points, channels)
+        if ctx.needs_input_grad[1]:
+            grad_weight = grad_keys.reshape(-1, w.shape[0]).t().to(w.dtype) @ p4.flatten(0, 1).to(w.dtype)
+            grad_weight = grad_weight.to(ctx.weight_dtype)
+        return grad_p4, grad_weight
 
 
 class FourierRelativeBias(nn.Module):
@@ -173,7 +230,16 @@ class GP2E(nn.Module):
 
     def attention(self, c: torch.Tensor, p4: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
         """Eq. 4: G (B, N, value_dim) from C (queries, values) and P4 (keys)."""
-        q, k, v = self._heads(self.query(c)), self._heads(self.key(p4)), self._heads(self.value(c))
+        return self._attend(c, self.key(p4), xyz)
+
+    def _queries_and_values(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q and V in one matmul: C is read once, and its gradient needs no sum of two."""
+        both = F.linear(c, torch.cat([self.query.weight, self.value.weight]))
+        return self._heads(both[..., : self.config.key_dim]), self._heads(both[..., self.config.key_dim :])
+
+    def _attend(self, c: torch.Tensor, keys: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        """G from C and the projected keys."""
+        (q, v), k = self._queries_and_values(c), self._heads(keys)
         if isinstance(self.position_bias, FourierRelativeBias):
             query_columns, key_columns = self.position_bias(xyz)
             # Pre-multiplied by 1/scale so that the kernel's scaling leaves B itself in the logits.
@@ -201,7 +267,7 @@ class GP2E(nn.Module):
         p3 = self.p3(p2)
         p4 = self.p4(p3)
         if self.config.fusion == "p1_p2_p3":
-            return torch.cat([p1, p2, p3], dim=-1), p4
+            return torch.cat([p1.to(p2.dtype), p2, p3], dim=-1), p4  # one dtype: no fp32 C under autocast
         return torch.cat([p2, p3, p4], dim=-1), p4
 
     def encode_points(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -224,5 +290,6 @@ class GP2E(nn.Module):
         return content, bias.to(content.dtype)
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
-        g, p4 = self.encode_points(xyz, rgb)
-        return torch.cat([max_over_points(g), max_over_points(p4)], dim=-1)
+        c, p4 = self.fused_and_p4(xyz, rgb)
+        keys, p4_max = KeysAndMaxOverPoints.apply(p4, self.key.weight)
+        return torch.cat([max_over_points(self._attend(c, keys, xyz)), p4_max], dim=-1)

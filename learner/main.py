@@ -111,6 +111,8 @@ def train_here(config: RunConfig, run_dir: Path, resume: bool, created: bool) ->
         run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
         print(f"[learner] metrics: {run.metrics_endpoint}", flush=True)
     print(f"[learner] run directory: {run_dir}", flush=True)
+    print(f"[learner] training on {run.trainer.device} in {run.trainer.precision} "
+          f"(trainer.amp = {config.trainer.amp!r})", flush=True)
     for stop_signal in (signal.SIGINT, signal.SIGTERM):
         signal.signal(stop_signal, run.request_stop)
     return run.execute(resume)

@@ -376,6 +376,8 @@ class Run:
         summary = {
             "task": self.config.env.task,
             "backbone": self.config.policy.backbone,
+            "device": str(self.trainer.device),
+            "precision": self.trainer.precision,
             "steps": self.trainer.step,
             "final_stage": self.trainer.stage,
             "stopped_by_controller": self.controller.stopped,

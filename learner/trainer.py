@@ -192,6 +192,11 @@ class Trainer:
         self.updates_per_round = config.updates_per_round
         self.metadata: dict[str, Any] = {}  # plain values saved with checkpoints (e.g. the env config)
 
+    @property
+    def precision(self) -> str:
+        """What the matmuls train in: "bf16" under autocast, else "fp32"."""
+        return "bf16" if self.amp else "fp32"
+
     def _new_average(self) -> torch.nn.Module:
         average = copy.deepcopy(self.policy)
         average.requires_grad_(False)

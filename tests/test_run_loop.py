@@ -163,6 +163,7 @@ def test_the_run_trains_to_its_step_budget_and_waits_for_the_last_evaluation(tmp
     assert [(v.version, v.step) for v in evaluator.submitted] == [(1, 4), (2, 6)]
     assert observed(run) == [1, 2]
     assert summary["steps"] == 6 and summary["evaluations"] == len(evaluator.submitted)
+    assert (summary["device"], summary["precision"]) == ("cpu", run.trainer.precision)
     assert len(read_jsonl(run.files.train_log)) == 3
     assert run.files.best.is_file()
 

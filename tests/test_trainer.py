@@ -127,6 +127,8 @@ def test_bfloat16_autocast_round_trains(source):
     stats = trainer.train_round()
     assert math.isfinite(stats.train_loss) and math.isfinite(stats.validation_loss)
     assert trainer.policy.head.mlp[-1].weight.dtype == torch.float32
+    assert trainer.precision == "bf16"
+    assert Trainer(small_config(amp=False), SMALL_GP2E, source).precision == "fp32"
     assert not torch.equal(trainer.policy.head.mlp[-1].weight, before)
 
 

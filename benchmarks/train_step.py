@@ -38,6 +38,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -49,6 +50,7 @@ from common.policy.gp2e import FUSED_CHANNELS, P2_CHANNELS, P3_CHANNELS, P4_CHAN
 from common.policy.pointnet import POINT_CHANNELS
 from learner.trainer import Trainer, TrainerConfig, bf16_is_fast
 
+REPO = Path(__file__).resolve().parents[1]
 STATE_DIM, ACTION_DIM = 25, 8
 LAYER_NORM_FLOPS, SOFTMAX_FLOPS, ADAM_FLOPS = 8, 5, 12
 GP2E_TARGET_OF_PEAK, STEP_RATIO_TARGET, BF16_SPEEDUP_TARGET = 0.3, 3.0, 2.5
@@ -178,7 +180,8 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one backbone in a child process (its own memory peak); halve the batch until it fits."""
     while True:
         child = subprocess.run(
-            [sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True, text=True
+            [sys.executable, "-m", "benchmarks.train_step", "--worker", json.dumps(spec)],
+            capture_output=True, text=True, cwd=REPO,  # this checkout's code, not an installed copy's
         )
         if child.returncode == 0:
             return {**spec, **json.loads(child.stdout.strip().splitlines()[-1])}

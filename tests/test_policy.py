@@ -131,8 +131,8 @@ def test_the_keys_and_max_node_has_the_gradients_of_the_two_operations():
 
 @pytest.mark.parametrize("fusion", ["p1_p2_p3", "p2_p3_p4"])
 def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
-    """forward (one node for the keys and P4's max, Q and V in one matmul) computes Eq. 3 on
-    encode_points' G and P4, with the same gradients for every weight."""
+    """forward (one node for the keys and P4's max) computes Eq. 3 on encode_points' G and P4, with the
+    same gradients for every weight, each a tensor of its own."""
     torch.manual_seed(0)
     model = GP2E(GP2EConfig(fusion=fusion))
     batch = make_batch(2, 40)
@@ -147,6 +147,8 @@ def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
         output.pow(2).sum().backward()
         gradients.append((output.detach(), [p.grad.clone() for p in model.parameters()]))
     (fused, fused_grads), (plain, plain_grads) = gradients
+    storages = [grad.untyped_storage().data_ptr() for grad in fused_grads]
+    assert len(set(storages)) == len(storages), "each weight's gradient must be a tensor of its own (DDP)"
     torch.testing.assert_close(fused, plain)
     for a, b in zip(fused_grads, plain_grads, strict=True):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)

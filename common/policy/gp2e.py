@@ -57,9 +57,10 @@ issue's target of at most 3x PointNet's step on two busy CPU cores.
 
 Speed, not semantics: in bf16 on a CPU with at most PLAIN_BF16_ATTENTION_MAX_POINTS points the
 attention runs as two matmuls and a softmax (faster there than the fused kernel; the N x N map is
-small), Q and V come from one matmul on C, and the keys and P4's max share one autograd node
-(KeysAndMaxOverPoints). Measured with ``benchmarks.train_step`` at the canary's settings (N = 256,
-batch 64, 2 threads, AVX-512 BF16), these took GP2E's bf16 step from 64 to 43 ms.
+small), and the keys and P4's max share one autograd node (KeysAndMaxOverPoints); docs/results.md
+("Training speed") has what they gained. Q and V from one matmul on C (a cat of the two weights) was
+faster too, but then two DDP ranks no longer trained like one trainer (weights 1e-3 apart after 17
+steps instead of 1e-7, tests/test_data_parallel.py), for a reason not found.
 """
 
 from __future__ import annotations
@@ -232,14 +233,9 @@ class GP2E(nn.Module):
         """Eq. 4: G (B, N, value_dim) from C (queries, values) and P4 (keys)."""
         return self._attend(c, self.key(p4), xyz)
 
-    def _queries_and_values(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q and V in one matmul: C is read once, and its gradient needs no sum of two."""
-        both = F.linear(c, torch.cat([self.query.weight, self.value.weight]))
-        return self._heads(both[..., : self.config.key_dim]), self._heads(both[..., self.config.key_dim :])
-
     def _attend(self, c: torch.Tensor, keys: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
         """G from C and the projected keys."""
-        (q, v), k = self._queries_and_values(c), self._heads(keys)
+        q, k, v = self._heads(self.query(c)), self._heads(keys), self._heads(self.value(c))
         if isinstance(self.position_bias, FourierRelativeBias):
             query_columns, key_columns = self.position_bias(xyz)
             # Pre-multiplied by 1/scale so that the kernel's scaling leaves B itself in the logits.

@@ -73,7 +73,13 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from common.policy.config import GP2EConfig
-from common.policy.pointnet import POINT_CHANNELS, PointwiseBlock, max_over_points, point_features
+from common.policy.pointnet import (
+    POINT_CHANNELS,
+    PointwiseBlock,
+    max_and_index_over_points,
+    max_over_points,
+    point_features,
+)
 
 P2_CHANNELS, P3_CHANNELS, P4_CHANNELS = 64, 128, 512
 FUSED_CHANNELS = {
@@ -121,11 +127,7 @@ class KeysAndMaxOverPoints(torch.autograd.Function):
     def forward(ctx, p4: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         w = weight.to(compute_dtype(p4))
         keys = p4.to(w.dtype) @ w.t()
-        if p4.is_cuda:
-            peak, index = p4.max(dim=1)
-        else:  # several times faster than max(dim=1) on CPU, like max_over_points
-            peak, index = F.adaptive_max_pool1d(p4.transpose(1, 2), 1, return_indices=True)
-            peak, index = peak.squeeze(-1), index.squeeze(-1)
+        peak, index = max_and_index_over_points(p4)
         ctx.save_for_backward(p4, w, index)
         ctx.weight_dtype = weight.dtype
         return keys, peak
@@ -133,17 +135,17 @@ class KeysAndMaxOverPoints(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_keys: torch.Tensor, grad_peak: torch.Tensor):
         p4, w, index = ctx.saved_tensors
+        batch, points, channels = p4.shape
+        grad_keys = grad_keys.reshape(batch * points, -1).to(w.dtype)  # one mm each, below
         grad_p4 = grad_weight = None
         if ctx.needs_input_grad[0]:
-            batch, points, channels = p4.shape
-            grad_p4 = (grad_keys.reshape(batch * points, -1).to(w.dtype) @ w).to(p4.dtype)  # one mm
+            grad_p4 = (grad_keys @ w).to(p4.dtype)
             rows = torch.arange(batch, device=p4.device).unsqueeze(1) * points + index
             flat = rows * channels + torch.arange(channels, device=p4.device)
             grad_p4.view(-1).index_put_((flat.flatten(),), grad_peak.to(p4.dtype).flatten(), accumulate=True)
             grad_p4 = grad_p4.view(batch, points, channels)
         if ctx.needs_input_grad[1]:
-            grad_weight = grad_keys.reshape(-1, w.shape[0]).t().to(w.dtype) @ p4.flatten(0, 1).to(w.dtype)
-            grad_weight = grad_weight.to(ctx.weight_dtype)
+            grad_weight = (grad_keys.t() @ p4.flatten(0, 1).to(w.dtype)).to(ctx.weight_dtype)
         return grad_p4, grad_weight
 
 

@@ -43,6 +43,15 @@ def max_over_points(x: torch.Tensor) -> torch.Tensor:
     return F.adaptive_max_pool1d(x.transpose(1, 2), 1).squeeze(-1)
 
 
+def max_and_index_over_points(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, C) -> the max over points and its point index, both (B, C); for a hand-written backward.
+    The CPU path pools like ``max_over_points``, for the same speed."""
+    if x.is_cuda:
+        return x.max(dim=1)
+    peak, index = F.adaptive_max_pool1d(x.transpose(1, 2), 1, return_indices=True)
+    return peak.squeeze(-1), index.squeeze(-1)
+
+
 class PointNet(nn.Module):
     """(xyz, rgb) of shape (B, N, 3) each -> global feature (B, 512)."""
 

@@ -47,29 +47,24 @@ def stage_one_validation(run: RunRecords) -> dict[int, float]:
             if r["stage"] == 1 and r.get("validation_loss") is not None}
 
 
-def common_steps(runs: list[RunRecords]) -> list[int]:
-    steps = set.intersection(*(set(stage_one_validation(run)) for run in runs))
+def common_steps(losses: list[dict[int, float]]) -> list[int]:
+    steps = set.intersection(*(set(run_losses) for run_losses in losses))
     if not steps:
         raise ConfigError("the runs share no stage-one step with a validation loss: compare runs that log "
                           "the same steps (the same trainer.updates_per_round)")
     return sorted(steps)
 
 
-def log_ratios(a: RunRecords, b: RunRecords, steps: list[int]) -> list[float]:
-    first, second = stage_one_validation(a), stage_one_validation(b)
-    return [abs(math.log(first[step] / second[step])) for step in steps]
-
-
 def comparison(runs: list[RunRecords]) -> dict[str, Any]:
     """The validation losses at the shared stage-one steps and the pairwise log-ratio spread."""
-    steps = common_steps(runs)
+    validation = {label(run): stage_one_validation(run) for run in runs}
+    steps = common_steps(list(validation.values()))
     pairs = []
-    for a, b in itertools.combinations(runs, 2):
-        ratios = log_ratios(a, b, steps)
-        pairs.append({"runs": (label(a), label(b)), "mean_abs_log_ratio": sum(ratios) / len(ratios),
+    for (first_name, first), (second_name, second) in itertools.combinations(validation.items(), 2):
+        ratios = [abs(math.log(first[step] / second[step])) for step in steps]
+        pairs.append({"runs": (first_name, second_name), "mean_abs_log_ratio": sum(ratios) / len(ratios),
                       "max_abs_log_ratio": max(ratios)})
-    return {"steps": steps, "validation": {label(run): stage_one_validation(run) for run in runs},
-            "pairs": pairs}
+    return {"steps": steps, "validation": validation, "pairs": pairs}
 
 
 def markdown_table(header: list[str], rows: list[list[str]]) -> str:

@@ -10,13 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from common.config import ConfigError, from_dict
-from common.policy import GP2E, GP2EConfig, PointNet, PolicyConfig, TanhMeanHead, build_policy
-from common.policy.gp2e import (
-    PLAIN_BF16_ATTENTION_MAX_POINTS,
-    FourierRelativeBias,
-    KeysAndMaxOverPoints,
-    fused_attention,
-)
+from common.policy import GP2E, GP2EConfig, PointNet, PolicyConfig, TanhMeanHead, build_policy, gp2e
+from common.policy.gp2e import FourierRelativeBias, KeysAndMaxOverPoints, fused_attention
 from common.policy.pointnet import max_over_points, point_features
 
 STATE_DIM = 7
@@ -154,13 +149,31 @@ def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
 
 
-@pytest.mark.parametrize("points", [PLAIN_BF16_ATTENTION_MAX_POINTS, PLAIN_BF16_ATTENTION_MAX_POINTS + 1])
-def test_bf16_attention_on_cpu_matches_float32(points, monkeypatch):
-    """Up to PLAIN_BF16_ATTENTION_MAX_POINTS the bf16 attention runs as plain matmuls and a softmax (the
-    fused kernel is not called), beyond it as the fused kernel; both agree with fp32 to bf16 precision."""
+@pytest.mark.parametrize("samples_per_block", [1, 4])
+def test_blocked_attention_has_the_gradients_of_attention_across_blocks(samples_per_block, monkeypatch):
+    """In float64 the blocked attention is softmax(q k^T * scale) v with exact gradients, also when the
+    B x H rows split into several blocks and the last one is short."""
+    points = 6
+    monkeypatch.setattr(gp2e, "BF16_ATTENTION_BLOCK_BYTES", samples_per_block * points * points * 8)
+    generator = torch.Generator().manual_seed(0)
+    q, k = (torch.randn(3, 2, points, 5, dtype=torch.float64, generator=generator) for _ in range(2))
+    v = torch.randn(3, 2, points, 4, dtype=torch.float64, generator=generator)
+    assert gp2e.BlockedBF16Attention.samples_per_block(q) == samples_per_block
+    torch.testing.assert_close(gp2e.BlockedBF16Attention.apply(q, k, v, 0.7),
+                               torch.softmax(q @ k.transpose(-1, -2) * 0.7, dim=-1) @ v)
+    leaves = [x.requires_grad_() for x in (q, k, v)]
+    assert torch.autograd.gradcheck(lambda *x: gp2e.BlockedBF16Attention.apply(*x, 0.7), leaves)
+
+
+@pytest.mark.parametrize("points", [40, 300])
+def test_bf16_attention_on_cpu_is_blocked_and_matches_float32(points, monkeypatch):
+    """In bf16 on a CPU the attention runs blocked (the fused kernel is not called), and its output and
+    gradients agree with fp32 to bf16 precision."""
     generator = torch.Generator().manual_seed(0)
     q, k, v = (torch.randn(2, 2, points, 16, generator=generator) for _ in range(3))
-    expected = F.scaled_dot_product_attention(q, k, v, scale=0.25)
+    expected_leaves = [x.clone().requires_grad_() for x in (q, k, v)]
+    expected = F.scaled_dot_product_attention(*expected_leaves, scale=0.25)
+    expected.sum().backward()
     fused_calls = []
     kernel = F.scaled_dot_product_attention
 
@@ -171,11 +184,12 @@ def test_bf16_attention_on_cpu_matches_float32(points, monkeypatch):
     monkeypatch.setattr(F, "scaled_dot_product_attention", counted_kernel)
     leaves = [x.bfloat16().requires_grad_() for x in (q, k, v)]
     output = fused_attention(*leaves, scale=0.25)
-    assert output.dtype == torch.bfloat16
-    assert bool(fused_calls) == (points > PLAIN_BF16_ATTENTION_MAX_POINTS)
+    assert output.dtype == torch.bfloat16 and not fused_calls
     torch.testing.assert_close(output.float(), expected, atol=2e-2, rtol=2e-2)
     output.float().sum().backward()
-    assert all(torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0 for x in leaves)
+    for leaf, expected_leaf in zip(leaves, expected_leaves, strict=True):
+        error = (leaf.grad.float() - expected_leaf.grad).norm() / expected_leaf.grad.norm()
+        assert error < 0.03, error
 
 
 def test_mlp_bias_attention_equals_explicit_eq4_across_chunks():

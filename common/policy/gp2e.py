@@ -55,12 +55,12 @@ attention's cost is N^2 times that width; measured as single-thread CPU time per
 2.4x at the default 48 and 2.2x at 32 (d_k 16, M 8, G 32). 48 keeps a 32-wide content match and the
 issue's target of at most 3x PointNet's step on two busy CPU cores.
 
-Speed, not semantics: in bf16 on a CPU with at most PLAIN_BF16_ATTENTION_MAX_POINTS points the
-attention runs as two matmuls and a softmax (faster there than the fused kernel; the N x N map is
-small), and the keys and P4's max share one autograd node (KeysAndMaxOverPoints); docs/results.md
-("Training speed") has what they gained. Q and V from one matmul on C (a cat of the two weights) was
-faster too, but then two DDP ranks no longer trained like one trainer (weights 1e-3 apart after 17
-steps instead of 1e-7, tests/test_data_parallel.py), for a reason not found.
+Speed, not semantics: in bf16 on a CPU the attention runs as plain bf16 matmuls and a softmax over
+blocks of samples, recomputed in the backward pass (BlockedBF16Attention; faster there than the fused
+kernel at every N measured), and the keys and P4's max share one autograd node (KeysAndMaxOverPoints);
+docs/results.md ("Training speed") has what they gained. Q and V from one matmul on C (a cat of the two
+weights) was faster too, but then two DDP ranks no longer trained like one trainer (weights 1e-3 apart
+after 17 steps instead of 1e-7, tests/test_data_parallel.py), for a reason not found.
 """
 
 from __future__ import annotations
@@ -87,19 +87,64 @@ FUSED_CHANNELS = {
     "p2_p3_p4": P2_CHANNELS + P3_CHANNELS + P4_CHANNELS,
 }
 POSITION_BIAS_INIT_STD = 0.02
-# Up to this many points the plain bf16 attention beats the fused CPU kernel (forward and backward,
-# 2 threads, AVX-512 BF16): 2.8x at 128 points, 1.6x at 256; even at 512, slower beyond.
-PLAIN_BF16_ATTENTION_MAX_POINTS = 256
+# bf16 attention scores per block of samples: small enough to stay in a CPU core pair's L2/L3 caches
+# between the matmuls and the softmax that read them (4 MiB per block was slower at 256 and 1,200 points).
+BF16_ATTENTION_BLOCK_BYTES = 2 * 1024 * 1024
+
+
+class BlockedBF16Attention(torch.autograd.Function):
+    """softmax(q k^T * scale) v in bf16 on a CPU: plain bf16 matmuls and a softmax, a block of samples
+    at a time, with the scores recomputed in the backward pass instead of stored.
+
+    On a CPU with AVX-512 BF16 but no AMX the fused kernel gains only about 1.3x from bf16, while bf16
+    matmuls run at about 4x fp32; each block's N x N scores stay in cache for the passes over them.
+    The scores are rounded to bf16 (the fused kernel keeps them in fp32), about twice its error against
+    fp32; the scale is folded into the queries so no pass over the scores multiplies it."""
+
+    @staticmethod
+    def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
+        scaled_q, k_rows, v_rows = (q * scale).flatten(0, -3), k.flatten(0, -3), v.flatten(0, -3)
+        out = v_rows.new_empty(*scaled_q.shape[:-1], v_rows.shape[-1])
+        block = BlockedBF16Attention.samples_per_block(q)
+        for start in range(0, scaled_q.shape[0], block):
+            rows = slice(start, start + block)
+            weights = torch.softmax(torch.bmm(scaled_q[rows], k_rows[rows].transpose(1, 2)), dim=-1)
+            torch.bmm(weights, v_rows[rows], out=out[rows])
+        ctx.save_for_backward(scaled_q, k_rows, v_rows)
+        ctx.scale, ctx.shapes = scale, (q.shape, k.shape, v.shape)
+        return out.view(*q.shape[:-1], v.shape[-1])
+
+    @staticmethod
+    def samples_per_block(q: torch.Tensor) -> int:
+        points = q.shape[-2]
+        return max(1, BF16_ATTENTION_BLOCK_BYTES // (points * points * q.element_size()))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: torch.Tensor):
+        scaled_q, k_rows, v_rows = ctx.saved_tensors
+        grad_rows = grad_out.to(v_rows.dtype).reshape(*scaled_q.shape[:-1], v_rows.shape[-1])
+        grad_q, grad_k, grad_v = (torch.empty_like(x) for x in (scaled_q, k_rows, v_rows))
+        block = BlockedBF16Attention.samples_per_block(scaled_q)
+        for start in range(0, scaled_q.shape[0], block):
+            rows = slice(start, start + block)
+            weights = torch.softmax(torch.bmm(scaled_q[rows], k_rows[rows].transpose(1, 2)), dim=-1)
+            torch.bmm(weights.transpose(1, 2), grad_rows[rows], out=grad_v[rows])
+            grad_weights = torch.bmm(grad_rows[rows], v_rows[rows].transpose(1, 2))
+            grad_scores = torch.ops.aten._softmax_backward_data(grad_weights, weights, -1, weights.dtype)
+            torch.bmm(grad_scores, k_rows[rows], out=grad_q[rows])
+            torch.bmm(grad_scores.transpose(1, 2), scaled_q[rows], out=grad_k[rows])
+        q_shape, k_shape, v_shape = ctx.shapes
+        return grad_q.mul_(ctx.scale).view(q_shape), grad_k.view(k_shape), grad_v.view(v_shape), None
 
 
 def fused_attention(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None
 ) -> torch.Tensor:
     """softmax(q k^T * scale + bias) v. scaled_dot_product_attention with q/k or v zero-padded to one
-    width so the fused kernels apply; in bf16 on a CPU with few points, the three plain operations."""
-    if bias is None and q.dtype == torch.bfloat16 and q.device.type == "cpu" \
-            and q.shape[-2] <= PLAIN_BF16_ATTENTION_MAX_POINTS:
-        return torch.softmax(q @ k.transpose(-1, -2) * scale, dim=-1) @ v
+    width so the fused kernels apply; without a bias in bf16 on a CPU, BlockedBF16Attention."""
+    if bias is None and q.dtype == torch.bfloat16 and q.device.type == "cpu":
+        return BlockedBF16Attention.apply(q, k, v, scale)
     qk_width, v_width = q.shape[-1], v.shape[-1]
     if qk_width < v_width:
         q = F.pad(q, (0, v_width - qk_width))

@@ -149,42 +149,57 @@ def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
 
 
-@pytest.mark.parametrize("samples_per_block", [1, 4])
-def test_blocked_attention_has_the_gradients_of_attention_across_blocks(samples_per_block, monkeypatch):
+def count_kernel_calls(monkeypatch) -> list[int]:
+    """Counts calls of the fused attention kernel from here on."""
+    calls = []
+    kernel = F.scaled_dot_product_attention
+
+    def counted_kernel(*args, **kwargs):
+        calls.append(1)
+        return kernel(*args, **kwargs)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", counted_kernel)
+    return calls
+
+
+@pytest.mark.parametrize(("samples_per_block", "logit_limit"), [(1, 60.0), (4, 60.0), (4, 0.0)])
+def test_blocked_attention_has_the_gradients_of_attention_across_blocks(
+    samples_per_block, logit_limit, monkeypatch
+):
     """In float64 the blocked attention is softmax(q k^T * scale) v with exact gradients, also when the
-    B x H rows split into several blocks and the last one is short."""
+    B x H rows split into several blocks and the last one is short, and when logits past the limit
+    send it to the fused kernel instead."""
     points = 6
     monkeypatch.setattr(gp2e, "BF16_ATTENTION_BLOCK_BYTES", samples_per_block * points * points * 8)
+    monkeypatch.setattr(gp2e, "UNSHIFTED_EXP_MAX_LOGIT", logit_limit)
+    kernel_calls = count_kernel_calls(monkeypatch)
     generator = torch.Generator().manual_seed(0)
     q, k = (torch.randn(3, 2, points, 5, dtype=torch.float64, generator=generator) for _ in range(2))
     v = torch.randn(3, 2, points, 4, dtype=torch.float64, generator=generator)
     assert gp2e.BlockedBF16Attention.samples_per_block(q) == samples_per_block
     torch.testing.assert_close(gp2e.BlockedBF16Attention.apply(q, k, v, 0.7),
                                torch.softmax(q @ k.transpose(-1, -2) * 0.7, dim=-1) @ v)
+    assert bool(kernel_calls) == (logit_limit == 0.0)
     leaves = [x.requires_grad_() for x in (q, k, v)]
     assert torch.autograd.gradcheck(lambda *x: gp2e.BlockedBF16Attention.apply(*x, 0.7), leaves)
 
 
-@pytest.mark.parametrize("points", [40, 300])
-def test_bf16_attention_on_cpu_is_blocked_and_matches_float32(points, monkeypatch):
-    """In bf16 on a CPU the attention runs blocked (the fused kernel is not called), and its output and
-    gradients agree with fp32 to bf16 precision."""
+@pytest.mark.parametrize(("points", "magnitude"), [(40, 1.0), (300, 1.0), (300, 6.0)])
+def test_bf16_attention_on_cpu_is_blocked_and_matches_float32(points, magnitude, monkeypatch):
+    """In bf16 on a CPU the attention runs blocked, and its output and gradients agree with fp32 on
+    the same (rounded) inputs to bf16 precision; logits too large for exp without the softmax's max
+    subtraction (here up to about 150) go to the fused kernel, with the same agreement."""
     generator = torch.Generator().manual_seed(0)
-    q, k, v = (torch.randn(2, 2, points, 16, generator=generator) for _ in range(3))
-    expected_leaves = [x.clone().requires_grad_() for x in (q, k, v)]
+    q, k = (torch.randn(2, 2, points, 16, generator=generator).mul(magnitude).bfloat16() for _ in range(2))
+    v = torch.randn(2, 2, points, 16, generator=generator).bfloat16()
+    expected_leaves = [x.float().requires_grad_() for x in (q, k, v)]
     expected = F.scaled_dot_product_attention(*expected_leaves, scale=0.25)
     expected.sum().backward()
-    fused_calls = []
-    kernel = F.scaled_dot_product_attention
-
-    def counted_kernel(*args, **kwargs):
-        fused_calls.append(1)
-        return kernel(*args, **kwargs)
-
-    monkeypatch.setattr(F, "scaled_dot_product_attention", counted_kernel)
-    leaves = [x.bfloat16().requires_grad_() for x in (q, k, v)]
+    kernel_calls = count_kernel_calls(monkeypatch)
+    leaves = [x.requires_grad_() for x in (q, k, v)]
     output = fused_attention(*leaves, scale=0.25)
-    assert output.dtype == torch.bfloat16 and not fused_calls
+    assert output.dtype == torch.bfloat16
+    assert bool(kernel_calls) == (magnitude > 1.0)
     torch.testing.assert_close(output.float(), expected, atol=2e-2, rtol=2e-2)
     output.float().sum().backward()
     for leaf, expected_leaf in zip(leaves, expected_leaves, strict=True):

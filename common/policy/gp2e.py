@@ -88,31 +88,48 @@ FUSED_CHANNELS = {
 }
 POSITION_BIAS_INIT_STD = 0.02
 # bf16 attention scores per block of samples: small enough to stay in a CPU core pair's L2/L3 caches
-# between the matmuls and the softmax that read them (4 MiB per block was slower at 256 and 1,200 points).
+# between the matmuls and the pass that read them (4 MiB per block was slower at 256 and 1,200 points).
 BF16_ATTENTION_BLOCK_BYTES = 2 * 1024 * 1024
+# Where every logit is at most this in magnitude, exp of the logits themselves can neither overflow nor
+# make a row's sum underflow (e^60 is about 1e26, bf16 and fp32 reach 3e38), so the softmax's max
+# subtraction, a pass of its own over the N x N scores, can be skipped.
+UNSHIFTED_EXP_MAX_LOGIT = 60.0
 
 
 class BlockedBF16Attention(torch.autograd.Function):
-    """softmax(q k^T * scale) v in bf16 on a CPU: plain bf16 matmuls and a softmax, a block of samples
-    at a time, with the scores recomputed in the backward pass instead of stored.
+    """softmax(q k^T * scale) v in bf16 on a CPU: plain bf16 matmuls, a block of samples at a time,
+    with the scores recomputed in the backward pass instead of stored.
 
     On a CPU with AVX-512 BF16 but no AMX the fused kernel gains only about 1.3x from bf16, while bf16
     matmuls run at about 4x fp32; each block's N x N scores stay in cache for the passes over them.
-    The scores are rounded to bf16 (the fused kernel keeps them in fp32), about twice its error against
-    fp32; the scale is folded into the queries so no pass over the scores multiplies it."""
+    Per block the forward is E = exp(q k^T * scale) and one matmul E [v | 1], whose last column is the
+    softmax's denominator; the backward is E's recomputation, three matmuls and one product with E.
+    That needs the logits bounded (|q_i| max_j |k_j| <= UNSHIFTED_EXP_MAX_LOGIT, Cauchy-Schwarz);
+    beyond it the fused kernel runs instead. The scores are rounded to bf16 (the fused kernel keeps
+    them in fp32): about 1.5x its error against fp32."""
 
     @staticmethod
     def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
-        scaled_q, k_rows, v_rows = (q * scale).flatten(0, -3), k.flatten(0, -3), v.flatten(0, -3)
-        out = v_rows.new_empty(*scaled_q.shape[:-1], v_rows.shape[-1])
+        ctx.scale, ctx.shapes = scale, (q.shape, k.shape, v.shape)
+        scaled_q, keys, values = (q * scale).flatten(0, -3), k.flatten(0, -3), v.flatten(0, -3)
+        wide = torch.promote_types(q.dtype, torch.float32)  # for the row sums and the division
+        norms = [torch.linalg.vector_norm(x, dim=-1, dtype=wide).amax(-1) for x in (scaled_q, keys)]
+        logit_bound = norms[0] * norms[1]
+        ctx.fused = bool(logit_bound.max() > UNSHIFTED_EXP_MAX_LOGIT)
+        if ctx.fused:
+            ctx.save_for_backward(q, k, v)
+            return padded_attention_kernel(q, k, v, scale)
+        width = values.shape[-1]
+        values_and_ones = torch.cat([values, values.new_ones(*values.shape[:-1], 1)], dim=-1)
+        sums = values.new_empty(*scaled_q.shape[:-1], width + 1)  # softmax numerators | denominator
         block = BlockedBF16Attention.samples_per_block(q)
         for start in range(0, scaled_q.shape[0], block):
             rows = slice(start, start + block)
-            weights = torch.softmax(torch.bmm(scaled_q[rows], k_rows[rows].transpose(1, 2)), dim=-1)
-            torch.bmm(weights, v_rows[rows], out=out[rows])
-        ctx.save_for_backward(scaled_q, k_rows, v_rows)
-        ctx.scale, ctx.shapes = scale, (q.shape, k.shape, v.shape)
-        return out.view(*q.shape[:-1], v.shape[-1])
+            weights = torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
+            torch.bmm(weights, values_and_ones[rows], out=sums[rows])
+        out = sums[..., :width] / sums[..., width:]
+        ctx.save_for_backward(scaled_q, keys, values_and_ones, out, sums[..., width:].to(wide).reciprocal())
+        return out.view(*q.shape[:-1], width)
 
     @staticmethod
     def samples_per_block(q: torch.Tensor) -> int:
@@ -122,29 +139,46 @@ class BlockedBF16Attention(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: torch.Tensor):
-        scaled_q, k_rows, v_rows = ctx.saved_tensors
-        grad_rows = grad_out.to(v_rows.dtype).reshape(*scaled_q.shape[:-1], v_rows.shape[-1])
-        grad_q, grad_k, grad_v = (torch.empty_like(x) for x in (scaled_q, k_rows, v_rows))
+        q_shape, k_shape, v_shape = ctx.shapes
+        if ctx.fused:
+            leaves = [x.detach().requires_grad_() for x in ctx.saved_tensors]
+            with torch.enable_grad():
+                out = padded_attention_kernel(*leaves, ctx.scale)
+            return *torch.autograd.grad(out, leaves, grad_out), None
+        scaled_q, keys, values_and_ones, out, inverse_denominator = ctx.saved_tensors
+        # dS = P * (dP - rowsum(dO * O)) with P = E / l: fold 1/l and the row sum into the left operand
+        # of dP's matmul, so dS is that matmul's output times E.
+        grad_rows = grad_out.to(out.dtype).reshape(out.shape)
+        row_dot = (grad_rows * out).sum(-1, keepdim=True, dtype=inverse_denominator.dtype)
+        grad_weighted = grad_rows * inverse_denominator.to(out.dtype)  # dO / l, dV's right operand
+        left = torch.cat([grad_weighted, (row_dot * inverse_denominator).neg_().to(out.dtype)], dim=-1)
+        grad_q, grad_k = torch.empty_like(scaled_q), torch.empty_like(keys)
+        grad_v = torch.empty_like(out)
         block = BlockedBF16Attention.samples_per_block(scaled_q)
         for start in range(0, scaled_q.shape[0], block):
             rows = slice(start, start + block)
-            weights = torch.softmax(torch.bmm(scaled_q[rows], k_rows[rows].transpose(1, 2)), dim=-1)
-            torch.bmm(weights.transpose(1, 2), grad_rows[rows], out=grad_v[rows])
-            grad_weights = torch.bmm(grad_rows[rows], v_rows[rows].transpose(1, 2))
-            grad_scores = torch.ops.aten._softmax_backward_data(grad_weights, weights, -1, weights.dtype)
-            torch.bmm(grad_scores, k_rows[rows], out=grad_q[rows])
+            weights = torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
+            torch.bmm(weights.transpose(1, 2), grad_weighted[rows], out=grad_v[rows])
+            grad_scores = torch.bmm(left[rows], values_and_ones[rows].transpose(1, 2)).mul_(weights)
+            torch.bmm(grad_scores, keys[rows], out=grad_q[rows])
             torch.bmm(grad_scores.transpose(1, 2), scaled_q[rows], out=grad_k[rows])
-        q_shape, k_shape, v_shape = ctx.shapes
         return grad_q.mul_(ctx.scale).view(q_shape), grad_k.view(k_shape), grad_v.view(v_shape), None
 
 
 def fused_attention(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """softmax(q k^T * scale + bias) v. scaled_dot_product_attention with q/k or v zero-padded to one
-    width so the fused kernels apply; without a bias in bf16 on a CPU, BlockedBF16Attention."""
+    """softmax(q k^T * scale + bias) v: without a bias in bf16 on a CPU BlockedBF16Attention, else the
+    fused kernel."""
     if bias is None and q.dtype == torch.bfloat16 and q.device.type == "cpu":
         return BlockedBF16Attention.apply(q, k, v, scale)
+    return padded_attention_kernel(q, k, v, scale, bias)
+
+
+def padded_attention_kernel(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """scaled_dot_product_attention with q/k or v zero-padded to one width so the fused kernels apply."""
     qk_width, v_width = q.shape[-1], v.shape[-1]
     if qk_width < v_width:
         q = F.pad(q, (0, v_width - qk_width))

@@ -37,9 +37,18 @@ def load_runs(run_dirs: list[str]) -> list[RunRecords]:
     return runs
 
 
-def label(run: RunRecords) -> str:
-    precision = (run.summary or {}).get("precision")
-    return f"{run.run_dir.name} ({precision})" if precision else run.run_dir.name
+def labels(runs: list[RunRecords]) -> list[str]:
+    """Each run's directory name and recorded precision; the path as given where two names are alike
+    (runs of one name from two sessions), so no run's column or curve replaces another's."""
+    names = [run.run_dir.name for run in runs]
+    labelled = []
+    for run, name in zip(runs, names, strict=True):
+        shown = str(run.run_dir) if names.count(name) > 1 else name
+        precision = (run.summary or {}).get("precision")
+        labelled.append(f"{shown} ({precision})" if precision else shown)
+    if len(set(labelled)) < len(labelled):
+        raise ConfigError("a run directory is given twice: give each run once")
+    return labelled
 
 
 def stage_one_validation(run: RunRecords) -> dict[int, float]:
@@ -57,7 +66,7 @@ def common_steps(losses: list[dict[int, float]]) -> list[int]:
 
 def comparison(runs: list[RunRecords]) -> dict[str, Any]:
     """The validation losses at the shared stage-one steps and the pairwise log-ratio spread."""
-    validation = {label(run): stage_one_validation(run) for run in runs}
+    validation = {name: stage_one_validation(run) for name, run in zip(labels(runs), runs, strict=True)}
     steps = common_steps(list(validation.values()))
     pairs = []
     for (first_name, first), (second_name, second) in itertools.combinations(validation.items(), 2):
@@ -93,13 +102,13 @@ def build_figure(runs: list[RunRecords]):
     figure = Figure(figsize=FIGURE_SIZE_INCHES, dpi=FIGURE_DPI)
     FigureCanvasAgg(figure)
     train_axes, validation_axes = figure.subplots(2, 1, sharex=True)
-    for index, run in enumerate(runs):
+    for index, (run, name) in enumerate(zip(runs, labels(runs), strict=True)):
         colour = f"C{index}"
         steps = [r["step"] for r in run.rounds]
-        train_axes.plot(steps, [r["train_loss"] for r in run.rounds], color=colour, label=label(run))
+        train_axes.plot(steps, [r["train_loss"] for r in run.rounds], color=colour, label=name)
         validated = [r for r in run.rounds if r.get("validation_loss") is not None]
         validation_axes.plot([r["step"] for r in validated], [r["validation_loss"] for r in validated],
-                             color=colour, label=label(run))
+                             color=colour, label=name)
         switch = run.stage_two_start()
         if switch is not None:
             for axes in (train_axes, validation_axes):

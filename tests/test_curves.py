@@ -52,3 +52,19 @@ def test_bad_run_lists_are_one_line_errors(tmp_path, capsys):
     assert [line.split(":")[0] for line in errors] == ["error"] * 3
     assert "at least two" in errors[0] and "train.jsonl" in errors[1] and "no stage-one step" in errors[2]
     assert not (tmp_path / "x.png").exists()
+
+
+def test_runs_of_one_name_from_two_places_keep_a_column_each(tmp_path, capsys):
+    """Runs named alike (one run name in two sessions' folders) are labelled by their paths, so neither
+    replaces the other; the same directory twice is a one-line error."""
+    (tmp_path / "old").mkdir()
+    (tmp_path / "new").mkdir()
+    old = write_run(tmp_path / "old", "quickstart", {100: 0.02, 200: 0.01}, "bf16")
+    new = write_run(tmp_path / "new", "quickstart", {100: 0.01, 200: 0.01}, "bf16")
+    result = curves.comparison(curves.load_runs([str(old), str(new)]))
+    assert list(result["validation"]) == [f"{old} (bf16)", f"{new} (bf16)"]
+    (pair,) = result["pairs"]
+    assert pair["mean_abs_log_ratio"] == pytest.approx(math.log(2) / 2)
+    assert curves.run_cli(curves.main, [str(old), str(old), "--out", str(tmp_path / "x.png")]) == 2
+    assert "given twice" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()

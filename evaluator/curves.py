@@ -21,7 +21,7 @@ from typing import Any
 from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
-from evaluator.report import RunRecords
+from evaluator.report import RunRecords, distinct_names
 
 FIGURE_SIZE_INCHES = (10.0, 7.0)
 FIGURE_DPI = 110
@@ -38,14 +38,11 @@ def load_runs(run_dirs: list[str]) -> list[RunRecords]:
 
 
 def labels(runs: list[RunRecords]) -> list[str]:
-    """Each run's directory name and recorded precision; the path as given where two names are alike
-    (runs of one name from two sessions), so no run's column or curve replaces another's."""
-    names = [run.run_dir.name for run in runs]
+    """Each run's distinct name and recorded precision: no run's column or curve replaces another's."""
     labelled = []
-    for run, name in zip(runs, names, strict=True):
-        shown = str(run.run_dir) if names.count(name) > 1 else name
+    for run, name in zip(runs, distinct_names([run.run_dir for run in runs]), strict=True):
         precision = (run.summary or {}).get("precision")
-        labelled.append(f"{shown} ({precision})" if precision else shown)
+        labelled.append(f"{name} ({precision})" if precision else name)
     if len(set(labelled)) < len(labelled):
         raise ConfigError("a run directory is given twice: give each run once")
     return labelled

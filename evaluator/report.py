@@ -84,6 +84,13 @@ class RunRecords:
                      if record["decision"]["action"] == "switch_to_stage_two"), None)
 
 
+def distinct_names(run_dirs: list[Path]) -> list[str]:
+    """Each run's directory name, or the path as given where two names are alike (one run name in two
+    sessions' folders), so that tables and plots over several runs tell them apart."""
+    names = [run_dir.name for run_dir in run_dirs]
+    return [str(run_dir) if names.count(run_dir.name) > 1 else run_dir.name for run_dir in run_dirs]
+
+
 def build_figure(run: RunRecords):
     """The report figure (matplotlib ``Figure`` on the Agg canvas, no pyplot state): success panel on
     top, loss panel below; markers carry the labels PEAK_LABEL, BEST_LABEL and SWITCH_LABEL."""

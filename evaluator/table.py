@@ -27,7 +27,7 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from common.run_files import RunFiles
-from evaluator.report import RunRecords
+from evaluator.report import RunRecords, distinct_names
 from evaluator.stats import (
     difference_interval,
     format_mean_std,
@@ -213,9 +213,10 @@ def comparison_table(runs: list[SeedRun]) -> str:
 def ablation_table(runs: list[SeedRun]) -> str:
     """One row per run against the first: success, difference with its interval, paired p-value."""
     reference = runs[0]
-    lines = ["| run | method | success (95% CI) | difference to " + reference.run_dir.name + " (95% CI) "
+    names = distinct_names([run.run_dir for run in runs])
+    lines = ["| run | method | success (95% CI) | difference to " + names[0] + " (95% CI) "
              "| paired p (McNemar) | steps | last validation loss |", "|---" * 7 + "|"]
-    for run in runs:
+    for run, name in zip(runs, names, strict=True):
         low, high = wilson_interval(run.successes, run.episodes)
         success = f"{run.successes}/{run.episodes} = {run.success_rate:.2f} ({low:.2f}–{high:.2f})"
         if run is reference:
@@ -225,7 +226,7 @@ def ablation_table(runs: list[SeedRun]) -> str:
             paired = (format_p_value(paired_comparison(run.episode_successes, reference.episode_successes)
                                      .p_value) if same_episode_seeds(run, reference) else "other seeds")
         loss = "n/a" if run.last_validation_loss is None else f"{run.last_validation_loss:.4f}"
-        lines.append(f"| {run.run_dir.name} | {run.method} | {success} | {difference} | {paired} "
+        lines.append(f"| {name} | {run.method} | {success} | {difference} | {paired} "
                      f"| {run.steps:,} | {loss} |")
     return "\n".join(lines)
 

@@ -110,6 +110,9 @@ def test_ablation_rows_against_the_first_run_with_paired_seeds(tmp_path):
     # 4 seeds where only the reference succeeds, none the other way: McNemar 2 * 0.5^4.
     assert "| -0.40 (" in rows[3] and "| 0.12 |" in rows[3]
     assert "| +0.00 (" in rows[4] and "| 1.00 |" in rows[4] and "III: GP2E" in rows[4]
+    # The two PointNet runs have one directory name (in other folders): their rows give the paths.
+    assert rows[2].startswith(f"| {reference} |") and rows[3].startswith(f"| {worse} |")
+    assert rows[4].startswith(f"| {other.name} |") and f"difference to {reference} " in rows[0]
 
 
 def test_methods_compared_over_the_training_seeds_both_ran(tmp_path):

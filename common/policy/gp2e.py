@@ -55,12 +55,14 @@ attention's cost is N^2 times that width; measured as single-thread CPU time per
 2.4x at the default 48 and 2.2x at 32 (d_k 16, M 8, G 32). 48 keeps a 32-wide content match and the
 issue's target of at most 3x PointNet's step on two busy CPU cores.
 
-Speed, not semantics: in bf16 on a CPU the attention runs as plain bf16 matmuls and a softmax over
-blocks of samples, recomputed in the backward pass (BlockedBF16Attention; faster there than the fused
-kernel at every N measured), and the keys and P4's max share one autograd node (KeysAndMaxOverPoints);
-docs/results.md ("Training speed") has what they gained. Q and V from one matmul on C (a cat of the two
-weights) was faster too, but then two DDP ranks no longer trained like one trainer (weights 1e-3 apart
-after 17 steps instead of 1e-7, tests/test_data_parallel.py), for a reason not found.
+Speed, not semantics: in bf16 on a CPU the attention runs as plain bf16 matmuls over blocks of samples,
+exp of the logits without the softmax's max pass where they are bounded, recomputed in the backward
+pass (BlockedBF16Attention: faster than the fused kernel there, 1.6x per training step at 1,200 points
+and even at 256 with the plain form it replaced), and the keys and P4's max share one autograd node
+(KeysAndMaxOverPoints); docs/results.md ("Training speed") has what they gained. Q and V from one
+matmul on C (a cat of the two weights) was faster too, but then two DDP ranks no longer trained like one
+trainer (weights 1e-3 apart after 17 steps instead of 1e-7, tests/test_data_parallel.py), for a reason
+not found.
 """
 
 from __future__ import annotations
@@ -106,7 +108,7 @@ class BlockedBF16Attention(torch.autograd.Function):
     softmax's denominator; the backward is E's recomputation, three matmuls and one product with E.
     That needs the logits bounded (|q_i| max_j |k_j| <= UNSHIFTED_EXP_MAX_LOGIT, Cauchy-Schwarz);
     beyond it the fused kernel runs instead. The scores are rounded to bf16 (the fused kernel keeps
-    them in fp32): about 1.5x its error against fp32."""
+    them in fp32): 1.5-2x its error against fp32."""
 
     @staticmethod
     def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:

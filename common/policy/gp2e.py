@@ -102,7 +102,7 @@ class BlockedBF16Attention(torch.autograd.Function):
     """softmax(q k^T * scale) v in bf16 on a CPU: plain bf16 matmuls, a block of samples at a time,
     with the scores recomputed in the backward pass instead of stored.
 
-    On a CPU with AVX-512 BF16 but no AMX the fused kernel gains only about 1.3x from bf16, while bf16
+    On a CPU with AVX-512 BF16 but no AMX the fused kernel gains only about 1.4x from bf16, while bf16
     matmuls run at about 4x fp32; each block's N x N scores stay in cache for the passes over them.
     Per block the forward is E = exp(q k^T * scale) and one matmul E [v | 1], whose last column is the
     softmax's denominator; the backward is E's recomputation, three matmuls and one product with E.
@@ -124,10 +124,7 @@ class BlockedBF16Attention(torch.autograd.Function):
         width = values.shape[-1]
         values_and_ones = torch.cat([values, values.new_ones(*values.shape[:-1], 1)], dim=-1)
         sums = values.new_empty(*scaled_q.shape[:-1], width + 1)  # softmax numerators | denominator
-        block = BlockedBF16Attention.samples_per_block(q)
-        for start in range(0, scaled_q.shape[0], block):
-            rows = slice(start, start + block)
-            weights = torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
+        for rows, weights in BlockedBF16Attention.unnormalised_weights(scaled_q, keys):
             torch.bmm(weights, values_and_ones[rows], out=sums[rows])
         out = sums[..., :width] / sums[..., width:]
         ctx.save_for_backward(scaled_q, keys, values_and_ones, out, sums[..., width:].to(wide).reciprocal())
@@ -137,6 +134,15 @@ class BlockedBF16Attention(torch.autograd.Function):
     def samples_per_block(q: torch.Tensor) -> int:
         points = q.shape[-2]
         return max(1, BF16_ATTENTION_BLOCK_BYTES // (points * points * q.element_size()))
+
+    @staticmethod
+    def unnormalised_weights(scaled_q: torch.Tensor, keys: torch.Tensor):
+        """(rows, E = exp(q k^T) of those rows) per block: the forward and its recomputation in the
+        backward, which must give the same E."""
+        block = BlockedBF16Attention.samples_per_block(scaled_q)
+        for start in range(0, scaled_q.shape[0], block):
+            rows = slice(start, start + block)
+            yield rows, torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -156,10 +162,7 @@ class BlockedBF16Attention(torch.autograd.Function):
         left = torch.cat([grad_weighted, (row_dot * inverse_denominator).neg_().to(out.dtype)], dim=-1)
         grad_q, grad_k = torch.empty_like(scaled_q), torch.empty_like(keys)
         grad_v = torch.empty_like(out)
-        block = BlockedBF16Attention.samples_per_block(scaled_q)
-        for start in range(0, scaled_q.shape[0], block):
-            rows = slice(start, start + block)
-            weights = torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
+        for rows, weights in BlockedBF16Attention.unnormalised_weights(scaled_q, keys):
             torch.bmm(weights.transpose(1, 2), grad_weighted[rows], out=grad_v[rows])
             grad_scores = torch.bmm(left[rows], values_and_ones[rows].transpose(1, 2)).mul_(weights)
             torch.bmm(grad_scores, keys[rows], out=grad_q[rows])

@@ -10,8 +10,10 @@ training uses). This is a benchmark: it prints PASS or MISS, it does not fail.
 FLOP counting: a multiply-add is 2 FLOPs. Forward = pointwise layers + LayerNorm (8 per element) + ReLU
 (1) + max pooling (1) + Q/K/V projections + the Fourier bias columns (or the pairwise bias MLP) + QK^T
 and AV at the widths the kernel really runs (after zero-padding) + softmax (5 per logit) + head. A step
-is counted as 3 x forward (backward = 2 x forward) plus 12 FLOPs per parameter for Adam. The fused
-attention backward recomputes QK^T, so the true work is a little higher than counted.
+is counted as the work it does: forward, backward = 2 x forward, and 12 FLOPs per parameter for Adam,
+except for GP2E's attention with the Fourier bias or none: its backward recomputes only the rows that
+hold a channel's max over points (three matmuls of value_dim x N x width per head and their softmax,
+common.policy.gp2e.AttentionMaxOverPoints), not the N x N of the full backward.
 
 Timing: each backbone runs ``--rounds`` times, alternating with the other, and the fastest of its timed
 steps counts (the median is printed beside it): on a machine shared with other jobs the fastest step is
@@ -93,6 +95,21 @@ def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim:
     head_widths = [feature + state_dim, *config.head_hidden, action_dim]
     flops["head"] = 2.0 * sum(a * b for a, b in zip(head_widths[:-1], head_widths[1:], strict=True))
     return flops
+
+
+ATTENTION_PARTS = ("attention QK^T", "attention AV", "softmax")
+
+
+def sample_step_flops(config: PolicyConfig, forward: dict[str, float], points: int) -> float:
+    """Forward and backward FLOPs per sample; the backward of GP2E's attention as it really runs."""
+    if config.backbone != "gp2e" or config.gp2e.position_bias == "mlp":
+        return 3 * sum(forward.values())
+    g = config.gp2e
+    attention = sum(forward[part] for part in ATTENTION_PARTS)
+    key_head = g.key_dim // g.num_heads + (2 * g.fourier_frequencies if g.position_bias == "fourier" else 0)
+    rows = g.value_dim  # one row per channel, over all heads
+    attention_backward = rows * points * (3 * 2.0 * key_head + SOFTMAX_FLOPS)
+    return 3 * (sum(forward.values()) - attention) + attention + attention_backward
 
 
 def matmul_peak(size: int, repeats: int, device: torch.device, dtype: torch.dtype) -> float:
@@ -269,7 +286,8 @@ def main() -> None:
     for r in results.values():
         config = PolicyConfig(backbone=r["backbone"], gp2e=GP2EConfig(**r["gp2e"]))
         forward = forward_flops(config, r["points"], STATE_DIM, ACTION_DIM)
-        r["step_flops"] = 3 * r["batch"] * sum(forward.values()) + ADAM_FLOPS * r["parameters"]
+        r["step_flops"] = r["batch"] * sample_step_flops(config, forward, r["points"]) \
+            + ADAM_FLOPS * r["parameters"]
         r["achieved"] = r["step_flops"] / r["step_seconds"]
         rise = f"{r['rise_bytes'] / 2**30:.2f} GiB" if "rise_bytes" in r else "-"
         print(

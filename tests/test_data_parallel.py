@@ -37,6 +37,21 @@ def source() -> InMemoryBatchSource:
     return InMemoryBatchSource(arrays, episodes, seed=3, val_fraction=0.1)
 
 
+def record_every_update(trainer: Trainer) -> list[dict]:
+    """From here on, each update's step, the weights it starts from and the gradient it applies."""
+    records, update = [], trainer.update
+
+    def recorded_update(batch, loss_scale=1.0):
+        weights = {name: p.detach().clone() for name, p in trainer.policy.named_parameters()}
+        loss = update(batch, loss_scale)
+        gradients = {name: p.grad.clone() for name, p in trainer.policy.named_parameters()}
+        records.append({"step": trainer.step, "weights": weights, "gradients": gradients})
+        return loss
+
+    trainer.update = recorded_update
+    return records
+
+
 def data_parallel_rank(rank: int, port: int, results: str) -> None:
     from learner.data_parallel import CommandChannel, DataParallelTrainer
 
@@ -45,12 +60,12 @@ def data_parallel_rank(rank: int, port: int, results: str) -> None:
     channel = CommandChannel()
     trainer = DataParallelTrainer(CONFIG, SMALL_GP2E, source(), seed=5, fit_state=rank == 0).join(channel)
     if rank == 0:
+        updates = record_every_update(trainer)
         losses = train_rounds(trainer)
         channel.send("stop")
-        weights = {name: value.tolist() for name, value in trainer.policy.state_dict().items()}
-        average = {name: value.tolist() for name, value in trainer.averaged.state_dict().items()}
-        with open(results, "w") as file:
-            json.dump({"losses": losses, "weights": weights, "average": average, "step": trainer.step}, file)
+        torch.save({"losses": torch.tensor(losses, dtype=torch.float64), "updates": updates,
+                    "weights": trainer.policy.state_dict(), "average": trainer.averaged.state_dict(),
+                    "step": trainer.step}, results)
     else:
         trainer.follow()
         with open(f"{results}.follower", "w") as file:
@@ -65,21 +80,46 @@ def free_port() -> int:
 
 
 def test_two_ranks_train_exactly_the_batches_of_one_trainer(tmp_path, single_thread):
-    results = tmp_path / "rank0.json"
+    """Every update of the two ranks (stage one, then stage two's odd batch of 6 + 7 with a fresh
+    optimizer) applies the gradient that one trainer computes on the whole batch from the same weights,
+    and reaches the weights (and in the end the average) that one trainer's update reaches from there.
+
+    Each update starts from the ranks' weights, not from one trainer's own run: the two sum in a
+    different order, and over many Adam steps rounding differences of 1e-7 grow to 1e-3 in the weights
+    (Adam's step is about lr wherever the gradient is small, and a max over points can switch points),
+    which would hide a real mistake of the same size or force a loose tolerance."""
+    results = tmp_path / "rank0.pt"
     torch.multiprocessing.start_processes(data_parallel_rank, args=(free_port(), str(results)), nprocs=2,
                                           start_method="spawn")
-    parallel = json.loads(results.read_text())
+    parallel = torch.load(results, weights_only=True)
     alone = Trainer(CONFIG, SMALL_GP2E, source(), seed=5)
+    forced, update = iter(parallel["updates"]), alone.update
+    gradient_errors, step_errors = {}, {}  # step_errors: the weights each update reaches, ranks and one
+
+    def update_from_the_ranks_weights(batch, loss_scale=1.0):
+        ranks = next(forced)
+        assert ranks["step"] == alone.step
+        with torch.no_grad():
+            for name, p in alone.policy.named_parameters():
+                error = float((p - ranks["weights"][name]).abs().max())
+                step_errors[name] = max(error, step_errors.get(name, 0.0))
+                p.copy_(ranks["weights"][name])
+        loss = update(batch, loss_scale)
+        for name, p in alone.policy.named_parameters():
+            error = float((p.grad - ranks["gradients"][name]).norm() / p.grad.norm().clamp_min(1e-30))
+            gradient_errors[name] = max(error, gradient_errors.get(name, 0.0))
+        return loss
+
+    alone.update = update_from_the_ranks_weights
     alone_losses = train_rounds(alone)
-    assert parallel["step"] == alone.step == 17
-    np.testing.assert_allclose(parallel["losses"], alone_losses, rtol=1e-4)
-    for name, value in alone.policy.state_dict().items():
-        np.testing.assert_allclose(np.asarray(parallel["weights"][name], dtype=np.float32), value.numpy(),
-                                   rtol=1e-3, atol=1e-5, err_msg=name)
-    for name, value in alone.averaged.state_dict().items():
-        np.testing.assert_allclose(np.asarray(parallel["average"][name], dtype=np.float32), value.numpy(),
-                                   rtol=1e-3, atol=1e-5, err_msg=name)
-    assert json.loads((tmp_path / "rank0.json.follower").read_text()) == {"keeps_an_average": False}
+    assert parallel["step"] == alone.step == len(parallel["updates"]) == 17
+    assert max(gradient_errors.values()) < 1e-5, gradient_errors
+    assert max(step_errors.values()) < 1e-5, step_errors  # Adam moves a weight by up to lr = 3e-4 a step
+    np.testing.assert_allclose(parallel["losses"].numpy(), alone_losses, rtol=1e-5)
+    for ranks, one in ((parallel["weights"], alone.policy), (parallel["average"], alone.averaged)):
+        for name, value in one.state_dict().items():
+            torch.testing.assert_close(ranks[name], value, rtol=1e-5, atol=1e-7, msg=name)
+    assert json.loads((tmp_path / "rank0.pt.follower").read_text()) == {"keeps_an_average": False}
 
 
 def test_a_stage_batch_smaller_than_the_group_is_refused(single_thread):

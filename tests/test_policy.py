@@ -11,8 +11,13 @@ import torch.nn.functional as F
 
 from common.config import ConfigError, from_dict
 from common.policy import GP2E, GP2EConfig, PointNet, PolicyConfig, TanhMeanHead, build_policy, gp2e
-from common.policy.gp2e import FourierRelativeBias, KeysAndMaxOverPoints, fused_attention
-from common.policy.pointnet import max_over_points, point_features
+from common.policy.gp2e import (
+    AttentionMaxOverPoints,
+    FourierRelativeBias,
+    KeysAndMaxOverPoints,
+    attention_output,
+)
+from common.policy.pointnet import max_and_index_over_points, max_over_points, point_features
 
 STATE_DIM = 7
 ACTION_LOW = np.array([-1.0, -1.0, -0.01], dtype=np.float32)
@@ -124,12 +129,16 @@ def test_the_keys_and_max_node_has_the_gradients_of_the_two_operations():
     assert torch.autograd.gradcheck(KeysAndMaxOverPoints.apply, (p4, weight))
 
 
-@pytest.mark.parametrize("fusion", ["p1_p2_p3", "p2_p3_p4"])
-def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
-    """forward (one node for the keys and P4's max) computes Eq. 3 on encode_points' G and P4, with the
-    same gradients for every weight, each a tensor of its own."""
+@pytest.mark.parametrize("options", [
+    {"fusion": "p1_p2_p3"},
+    {"fusion": "p2_p3_p4"},
+    {"num_heads": 2, "key_dim": 16, "value_dim": 16, "position_bias": "none"},
+])
+def test_gp2e_forward_equals_its_per_point_features_pooled(options):
+    """forward (one node for the keys and P4's max, one for the attention and G's max) computes Eq. 3
+    on encode_points' G and P4, with the same gradients for every weight, each a tensor of its own."""
     torch.manual_seed(0)
-    model = GP2E(GP2EConfig(fusion=fusion))
+    model = GP2E(GP2EConfig(**options))
     batch = make_batch(2, 40)
     def pooled_per_point_features() -> torch.Tensor:
         g, p4 = model.encode_points(batch["xyz"], batch["rgb"])
@@ -146,7 +155,7 @@ def test_gp2e_forward_equals_its_per_point_features_pooled(fusion):
     assert len(set(storages)) == len(storages), "each weight's gradient must be a tensor of its own (DDP)"
     torch.testing.assert_close(fused, plain)
     for a, b in zip(fused_grads, plain_grads, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)  # fp32: two summation orders
 
 
 def count_kernel_calls(monkeypatch) -> list[int]:
@@ -162,49 +171,80 @@ def count_kernel_calls(monkeypatch) -> list[int]:
     return calls
 
 
-@pytest.mark.parametrize(("samples_per_block", "logit_limit"), [(1, 60.0), (4, 60.0), (4, 0.0)])
-def test_blocked_attention_has_the_gradients_of_attention_across_blocks(
-    samples_per_block, logit_limit, monkeypatch
-):
-    """In float64 the blocked attention is softmax(q k^T * scale) v with exact gradients, also when the
-    B x H rows split into several blocks and the last one is short, and when logits past the limit
-    send it to the fused kernel instead."""
+@pytest.mark.parametrize("samples_per_block", [1, 4])
+def test_blocked_attention_is_attention_across_blocks(samples_per_block, monkeypatch):
+    """In float64 the blocked attention is softmax(q k^T * scale) v, also when the B x H rows split into
+    several blocks and the last one is short."""
     points = 6
     monkeypatch.setattr(gp2e, "BF16_ATTENTION_BLOCK_BYTES", samples_per_block * points * points * 8)
-    monkeypatch.setattr(gp2e, "UNSHIFTED_EXP_MAX_LOGIT", logit_limit)
-    kernel_calls = count_kernel_calls(monkeypatch)
     generator = torch.Generator().manual_seed(0)
     q, k = (torch.randn(3, 2, points, 5, dtype=torch.float64, generator=generator) for _ in range(2))
     v = torch.randn(3, 2, points, 4, dtype=torch.float64, generator=generator)
-    assert gp2e.BlockedBF16Attention.samples_per_block(q) == samples_per_block
-    torch.testing.assert_close(gp2e.BlockedBF16Attention.apply(q, k, v, 0.7),
+    assert gp2e.samples_per_block(q) == samples_per_block
+    torch.testing.assert_close(gp2e.blocked_attention(q, k, v, 0.7),
                                torch.softmax(q @ k.transpose(-1, -2) * 0.7, dim=-1) @ v)
-    assert bool(kernel_calls) == (logit_limit == 0.0)
+
+
+def test_bf16_attention_outside_autograd_is_blocked_where_the_logits_are_bounded(monkeypatch):
+    """The blocked path runs in bf16 on a CPU without autograd; with autograd, or logits past the limit
+    for exp without the max subtraction, the fused kernel runs, and all agree with fp32."""
+    generator = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 1, 50, 16, generator=generator).bfloat16() for _ in range(3))
+    expected = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), scale=0.25)
+    kernel_calls = count_kernel_calls(monkeypatch)
+    with torch.no_grad():
+        blocked = attention_output(q, k, v, 0.25)
+    assert not kernel_calls
+    monkeypatch.setattr(gp2e, "UNSHIFTED_EXP_MAX_LOGIT", 0.0)
+    with torch.no_grad():
+        past_the_limit = attention_output(q, k, v, 0.25)
+    assert len(kernel_calls) == 1
+    monkeypatch.undo()
+    kernel_calls = count_kernel_calls(monkeypatch)
+    with_autograd = attention_output(q.requires_grad_(), k, v, 0.25)
+    assert len(kernel_calls) == 1
+    for output in (blocked, past_the_limit, with_autograd):
+        assert output.dtype == torch.bfloat16
+        torch.testing.assert_close(output.float(), expected, atol=2e-2, rtol=2e-2)
+
+
+@pytest.mark.parametrize(("heads", "value_width"), [(1, 4), (2, 3)])
+def test_attention_max_node_has_the_gradients_of_attention_then_max(heads, value_width):
+    """In float64 the one node is max over points of softmax(q k^T * scale) v, with exact gradients,
+    though its backward pass recomputes only the rows that hold a channel's max."""
+    generator = torch.Generator().manual_seed(0)
+    q, k = (torch.randn(3, heads, 7, 5, dtype=torch.float64, generator=generator) for _ in range(2))
+    v = torch.randn(3, heads, 7, value_width, dtype=torch.float64, generator=generator)
+    expected = (torch.softmax(q @ k.transpose(-1, -2) * 0.7, dim=-1) @ v).amax(dim=2)
+    torch.testing.assert_close(AttentionMaxOverPoints.apply(q, k, v, 0.7), expected)
     leaves = [x.requires_grad_() for x in (q, k, v)]
-    assert torch.autograd.gradcheck(lambda *x: gp2e.BlockedBF16Attention.apply(*x, 0.7), leaves)
+    assert torch.autograd.gradcheck(lambda *x: AttentionMaxOverPoints.apply(*x, 0.7), leaves)
 
 
 @pytest.mark.parametrize(("points", "magnitude"), [(40, 1.0), (300, 1.0), (300, 6.0)])
-def test_bf16_attention_on_cpu_is_blocked_and_matches_float32(points, magnitude, monkeypatch):
-    """In bf16 on a CPU the attention runs blocked, and its output and gradients agree with fp32 on
-    the same (rounded) inputs to bf16 precision; logits too large for exp without the softmax's max
-    subtraction (here up to about 150) go to the fused kernel, with the same agreement."""
+def test_bf16_attention_max_on_cpu_matches_float32(points, magnitude, monkeypatch):
+    """In bf16 on a CPU the node's forward runs blocked (the fused kernel where logits are too large for
+    exp without the max subtraction, here up to about 150), and its output and gradients agree with
+    fp32 on the same rounded inputs: the output to bf16 precision, the gradients, taken at the points
+    bf16 found the maxima at (rounding may move a max to another point), to 1 %."""
     generator = torch.Generator().manual_seed(0)
     q, k = (torch.randn(2, 2, points, 16, generator=generator).mul(magnitude).bfloat16() for _ in range(2))
     v = torch.randn(2, 2, points, 16, generator=generator).bfloat16()
-    expected_leaves = [x.float().requires_grad_() for x in (q, k, v)]
-    expected = F.scaled_dot_product_attention(*expected_leaves, scale=0.25)
-    expected.sum().backward()
     kernel_calls = count_kernel_calls(monkeypatch)
     leaves = [x.requires_grad_() for x in (q, k, v)]
-    output = fused_attention(*leaves, scale=0.25)
+    output = AttentionMaxOverPoints.apply(*leaves, 0.25)
     assert output.dtype == torch.bfloat16
     assert bool(kernel_calls) == (magnitude > 1.0)
-    torch.testing.assert_close(output.float(), expected, atol=2e-2, rtol=2e-2)
     output.float().sum().backward()
+    with torch.no_grad():
+        _, index = max_and_index_over_points(attention_output(q, k, v, 0.25).flatten(0, 1))
+    expected_leaves = [x.detach().float().requires_grad_() for x in (q, k, v)]
+    attended = F.scaled_dot_product_attention(*expected_leaves, scale=0.25)
+    torch.testing.assert_close(output.float(), attended.amax(dim=2), atol=2e-2, rtol=2e-2)
+    attended.gather(2, index.unflatten(0, (2, 2)).unsqueeze(2)).sum().backward()
     for leaf, expected_leaf in zip(leaves, expected_leaves, strict=True):
         error = (leaf.grad.float() - expected_leaf.grad).norm() / expected_leaf.grad.norm()
-        assert error < 0.03, error
+        assert error < 0.01, error
 
 
 def test_mlp_bias_attention_equals_explicit_eq4_across_chunks():

@@ -55,14 +55,17 @@ attention's cost is N^2 times that width; measured as single-thread CPU time per
 2.4x at the default 48 and 2.2x at 32 (d_k 16, M 8, G 32). 48 keeps a 32-wide content match and the
 issue's target of at most 3x PointNet's step on two busy CPU cores.
 
-Speed, not semantics: in bf16 on a CPU the attention runs as plain bf16 matmuls over blocks of samples,
-exp of the logits without the softmax's max pass where they are bounded, recomputed in the backward
-pass (BlockedBF16Attention: faster than the fused kernel there, 1.6x per training step at 1,200 points
-and even at 256 with the plain form it replaced), and the keys and P4's max share one autograd node
-(KeysAndMaxOverPoints); docs/results.md ("Training speed") has what they gained. Q and V from one
-matmul on C (a cat of the two weights) was faster too, but then two DDP ranks no longer trained like one
-trainer (weights 1e-3 apart after 17 steps instead of 1e-7, tests/test_data_parallel.py), for a reason
-not found.
+Speed, not semantics (docs/results.md, "Training speed", has what each gained):
+- Eq. 3's max of G and Eq. 4's attention are one autograd node (AttentionMaxOverPoints). The max
+  passes each channel's gradient to a single point, so the backward pass needs the attention rows of
+  at most value_dim points per sample, not all N: it recomputes just those rows (their logits and
+  softmax in fp32), which made the attention's backward pass a small part of a step.
+- In bf16 on a CPU the forward runs as plain bf16 matmuls over blocks of samples, exp of the logits
+  without the softmax's max pass where they are bounded (blocked_attention: faster than the fused
+  kernel there).
+- The keys and P4's max share one autograd node (KeysAndMaxOverPoints).
+Q and V from one matmul on C (a cat of the two weights) gains 1-2 % of a bf16 step since then, so
+they stay two projections.
 """
 
 from __future__ import annotations
@@ -98,86 +101,91 @@ BF16_ATTENTION_BLOCK_BYTES = 2 * 1024 * 1024
 UNSHIFTED_EXP_MAX_LOGIT = 60.0
 
 
-class BlockedBF16Attention(torch.autograd.Function):
-    """softmax(q k^T * scale) v in bf16 on a CPU: plain bf16 matmuls, a block of samples at a time,
-    with the scores recomputed in the backward pass instead of stored.
+class AttentionMaxOverPoints(torch.autograd.Function):
+    """max over points of softmax(q k^T * scale) v: Eq. 3's max of Eq. 4's G in one node, (B, H, N, d)
+    -> (B, H, value width).
 
-    On a CPU with AVX-512 BF16 but no AMX the fused kernel gains only about 1.4x from bf16, while bf16
-    matmuls run at about 4x fp32; each block's N x N scores stay in cache for the passes over them.
-    Per block the forward is E = exp(q k^T * scale) and one matmul E [v | 1], whose last column is the
-    softmax's denominator; the backward is E's recomputation, three matmuls and one product with E.
-    That needs the logits bounded (|q_i| max_j |k_j| <= UNSHIFTED_EXP_MAX_LOGIT, Cauchy-Schwarz);
-    beyond it the fused kernel runs instead. The scores are rounded to bf16 (the fused kernel keeps
-    them in fp32): 1.5-2x its error against fp32."""
+    The max passes each channel's gradient to one point, so in the backward pass only those points'
+    rows of the attention carry a gradient: one row per channel, value width x N logits per head
+    instead of N x N. The backward recomputes just those rows, their logits and softmax in fp32: at
+    1,200 points and width 48 a 25th of the full backward's matmuls, and in bf16 more precise than it
+    (0.2 % from fp32's gradients). Ties go to one point, as for ``max_over_points``."""
 
     @staticmethod
     def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
-        ctx.scale, ctx.shapes = scale, (q.shape, k.shape, v.shape)
-        scaled_q, keys, values = (q * scale).flatten(0, -3), k.flatten(0, -3), v.flatten(0, -3)
-        wide = torch.promote_types(q.dtype, torch.float32)  # for the row sums and the division
-        norms = [torch.linalg.vector_norm(x, dim=-1, dtype=wide).amax(-1) for x in (scaled_q, keys)]
-        logit_bound = norms[0] * norms[1]
-        ctx.fused = bool(logit_bound.max() > UNSHIFTED_EXP_MAX_LOGIT)
-        if ctx.fused:
-            ctx.save_for_backward(q, k, v)
-            return padded_attention_kernel(q, k, v, scale)
-        width = values.shape[-1]
-        values_and_ones = torch.cat([values, values.new_ones(*values.shape[:-1], 1)], dim=-1)
-        sums = values.new_empty(*scaled_q.shape[:-1], width + 1)  # softmax numerators | denominator
-        for rows, weights in BlockedBF16Attention.unnormalised_weights(scaled_q, keys):
-            torch.bmm(weights, values_and_ones[rows], out=sums[rows])
-        out = sums[..., :width] / sums[..., width:]
-        ctx.save_for_backward(scaled_q, keys, values_and_ones, out, sums[..., width:].to(wide).reciprocal())
-        return out.view(*q.shape[:-1], width)
-
-    @staticmethod
-    def samples_per_block(q: torch.Tensor) -> int:
-        points = q.shape[-2]
-        return max(1, BF16_ATTENTION_BLOCK_BYTES // (points * points * q.element_size()))
-
-    @staticmethod
-    def unnormalised_weights(scaled_q: torch.Tensor, keys: torch.Tensor):
-        """(rows, E = exp(q k^T) of those rows) per block: the forward and its recomputation in the
-        backward, which must give the same E."""
-        block = BlockedBF16Attention.samples_per_block(scaled_q)
-        for start in range(0, scaled_q.shape[0], block):
-            rows = slice(start, start + block)
-            yield rows, torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
+        heads = q.shape[1]
+        attended = attention_output(q, k, v, scale)  # no autograd in here: the fastest forward applies
+        peak, index = max_and_index_over_points(attended.flatten(0, 1))
+        peak, index = peak.unflatten(0, (-1, heads)), index.unflatten(0, (-1, heads))
+        ctx.scale = scale
+        ctx.save_for_backward(q, k, v, index)
+        return peak
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_out: torch.Tensor):
-        q_shape, k_shape, v_shape = ctx.shapes
-        if ctx.fused:
-            leaves = [x.detach().requires_grad_() for x in ctx.saved_tensors]
-            with torch.enable_grad():
-                out = padded_attention_kernel(*leaves, ctx.scale)
-            return *torch.autograd.grad(out, leaves, grad_out), None
-        scaled_q, keys, values_and_ones, out, inverse_denominator = ctx.saved_tensors
-        # dS = P * (dP - rowsum(dO * O)) with P = E / l: fold 1/l and the row sum into the left operand
-        # of dP's matmul, so dS is that matmul's output times E.
-        grad_rows = grad_out.to(out.dtype).reshape(out.shape)
-        row_dot = (grad_rows * out).sum(-1, keepdim=True, dtype=inverse_denominator.dtype)
-        grad_weighted = grad_rows * inverse_denominator.to(out.dtype)  # dO / l, dV's right operand
-        left = torch.cat([grad_weighted, (row_dot * inverse_denominator).neg_().to(out.dtype)], dim=-1)
-        grad_q, grad_k = torch.empty_like(scaled_q), torch.empty_like(keys)
-        grad_v = torch.empty_like(out)
-        for rows, weights in BlockedBF16Attention.unnormalised_weights(scaled_q, keys):
-            torch.bmm(weights.transpose(1, 2), grad_weighted[rows], out=grad_v[rows])
-            grad_scores = torch.bmm(left[rows], values_and_ones[rows].transpose(1, 2)).mul_(weights)
-            torch.bmm(grad_scores, keys[rows], out=grad_q[rows])
-            torch.bmm(grad_scores.transpose(1, 2), scaled_q[rows], out=grad_k[rows])
-        return grad_q.mul_(ctx.scale).view(q_shape), grad_k.view(k_shape), grad_v.view(v_shape), None
+    def backward(ctx, grad_peak: torch.Tensor):
+        q, k, v, index = ctx.saved_tensors
+        wide = torch.promote_types(q.dtype, torch.float32)
+        row_index = index.unsqueeze(-1).expand(*index.shape, q.shape[-1])
+        # (B, H, width, d): the row each channel's max is in, times the scale (so it serves dK as well)
+        scaled_rows = q.gather(2, row_index).mul_(ctx.scale)
+        weights = torch.softmax(scaled_rows.to(wide) @ k.transpose(-1, -2).to(wide), dim=-1)
+        values = v.transpose(-1, -2).to(wide, memory_format=torch.contiguous_format, copy=True)  # V's columns
+        pooled = torch.linalg.vecdot(weights, values).unsqueeze(-1)  # the forward's peaks, in fp32
+        grad_values = weights.mul_(grad_peak.to(wide).unsqueeze(-1))  # dV^T, each channel from its row
+        grad_scores = values.sub_(pooled).mul_(grad_values).to(q.dtype)  # dS = P * (dP - rowsum(dO * O))
+        grad_k = grad_scores.transpose(-1, -2) @ scaled_rows
+        grad_rows = (grad_scores @ k).mul_(ctx.scale)
+        # index_put_ rather than scatter_add_: it has a deterministic CUDA kernel (trainer.deterministic)
+        samples, points = q.shape[0] * q.shape[1], q.shape[2]
+        rows = (torch.arange(samples, device=q.device).unsqueeze(1) * points + index.flatten(0, 1)).flatten()
+        grad_q = torch.zeros(q.shape, dtype=q.dtype, device=q.device)  # contiguous, whatever q's layout
+        grad_q.view(samples * points, -1).index_put_((rows,), grad_rows.flatten(0, 2), accumulate=True)
+        return grad_q, grad_k, grad_values.transpose(-1, -2).to(v.dtype), None
 
 
-def fused_attention(
+def attention_output(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """softmax(q k^T * scale + bias) v: without a bias in bf16 on a CPU BlockedBF16Attention, else the
-    fused kernel."""
-    if bias is None and q.dtype == torch.bfloat16 and q.device.type == "cpu":
-        return BlockedBF16Attention.apply(q, k, v, scale)
+    """softmax(q k^T * scale + bias) v. Outside autograd, without a bias, in bf16 on a CPU and with
+    logits bounded so that exp needs no max subtraction: blocked_attention; else the fused kernel."""
+    needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (q, k, v))
+    if (bias is None and not needs_grad and q.dtype == torch.bfloat16 and q.device.type == "cpu"
+            and logits_are_bounded(q, k, scale)):
+        return blocked_attention(q, k, v, scale)
     return padded_attention_kernel(q, k, v, scale, bias)
+
+
+def logits_are_bounded(q: torch.Tensor, k: torch.Tensor, scale: float) -> bool:
+    """Every |q_i . k_j| * scale <= UNSHIFTED_EXP_MAX_LOGIT, by Cauchy-Schwarz on the largest norms."""
+    q_norm, k_norm = (torch.linalg.vector_norm(x, dim=-1, dtype=torch.float32).amax(-1) for x in (q, k))
+    return bool((q_norm * k_norm).max() * scale <= UNSHIFTED_EXP_MAX_LOGIT)
+
+
+def blocked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
+    """softmax(q k^T * scale) v as plain matmuls, a block of samples at a time, for bounded logits.
+
+    On a CPU with AVX-512 BF16 but no AMX the fused kernel gains only about 1.4x from bf16, while bf16
+    matmuls run at about 4x fp32; each block's N x N scores stay in cache between the two matmuls. Per
+    block: E = exp(q k^T * scale) without the softmax's max pass, and one matmul E [v | 1], whose last
+    column is the softmax's denominator. The scores are rounded to the inputs' dtype (the fused kernel
+    keeps them in fp32): 1.5-2x its error against fp32 in bf16."""
+    scaled_q, keys, values = (q * scale).flatten(0, -3), k.flatten(0, -3), v.flatten(0, -3)
+    width = values.shape[-1]
+    values_and_ones = torch.cat([values, values.new_ones(*values.shape[:-1], 1)], dim=-1)
+    sums = values.new_empty(*scaled_q.shape[:-1], width + 1)  # softmax numerators | denominator
+    block = samples_per_block(scaled_q)
+    for start in range(0, scaled_q.shape[0], block):
+        rows = slice(start, start + block)
+        weights = torch.bmm(scaled_q[rows], keys[rows].transpose(1, 2)).exp_()
+        torch.bmm(weights, values_and_ones[rows], out=sums[rows])
+    return (sums[..., :width] / sums[..., width:]).view(*q.shape[:-1], width)
+
+
+def samples_per_block(q: torch.Tensor) -> int:
+    """How many (sample, head) rows of blocked_attention's N x N scores fit BF16_ATTENTION_BLOCK_BYTES."""
+    points = q.shape[-2]
+    return max(1, BF16_ATTENTION_BLOCK_BYTES // (points * points * q.element_size()))
 
 
 def padded_attention_kernel(
@@ -313,34 +321,38 @@ class GP2E(nn.Module):
         self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, query_xyz: torch.Tensor, xyz: torch.Tensor
     ) -> torch.Tensor:
         bias = self.position_bias(query_xyz, xyz).to(q.dtype)
-        return fused_attention(q, k, v, self.scale, bias)
+        return attention_output(q, k, v, self.scale, bias)
 
     def attention(self, c: torch.Tensor, p4: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
         """Eq. 4: G (B, N, value_dim) from C (queries, values) and P4 (keys)."""
-        return self._attend(c, self.key(p4), xyz)
+        return self._attend(c, self.key(p4), xyz).transpose(1, 2).flatten(2)
 
-    def _attend(self, c: torch.Tensor, keys: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
-        """G from C and the projected keys."""
+    def _queries_keys_values(
+        self, c: torch.Tensor, keys: torch.Tensor, xyz: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """q, k, v (B, H, N, width) from C and the projected keys, with the Fourier bias's columns."""
         q, k, v = self._heads(self.query(c)), self._heads(keys), self._heads(self.value(c))
         if isinstance(self.position_bias, FourierRelativeBias):
             query_columns, key_columns = self.position_bias(xyz)
             # Pre-multiplied by 1/scale so that the kernel's scaling leaves B itself in the logits.
             q = torch.cat([q, (query_columns / self.scale).to(q.dtype)], dim=-1)
             k = torch.cat([k, key_columns.to(k.dtype)], dim=-1)
-            g = fused_attention(q, k, v, self.scale)
-        elif isinstance(self.position_bias, MLPRelativeBias):
-            chunk = self.config.query_chunk
-            blocks = []
-            for start in range(0, q.shape[2], chunk):
-                args = (q[:, :, start : start + chunk], k, v, xyz[:, start : start + chunk], xyz)
-                if torch.is_grad_enabled():
-                    blocks.append(checkpoint(self._attend_mlp_chunk, *args, use_reentrant=False))
-                else:
-                    blocks.append(self._attend_mlp_chunk(*args))
-            g = torch.cat(blocks, dim=2)
-        else:
-            g = fused_attention(q, k, v, self.scale)
-        return g.transpose(1, 2).flatten(2)
+        return q, k, v
+
+    def _attend(self, c: torch.Tensor, keys: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        """G (B, H, N, value width) from C and the projected keys."""
+        q, k, v = self._queries_keys_values(c, keys, xyz)
+        if not isinstance(self.position_bias, MLPRelativeBias):
+            return attention_output(q, k, v, self.scale)
+        chunk = self.config.query_chunk
+        blocks = []
+        for start in range(0, q.shape[2], chunk):
+            args = (q[:, :, start : start + chunk], k, v, xyz[:, start : start + chunk], xyz)
+            if torch.is_grad_enabled():
+                blocks.append(checkpoint(self._attend_mlp_chunk, *args, use_reentrant=False))
+            else:
+                blocks.append(self._attend_mlp_chunk(*args))
+        return torch.cat(blocks, dim=2)
 
     def fused_and_p4(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """C of Eq. 2 (queries and values) and P4 (keys, and the other half of Eq. 3's max)."""
@@ -374,4 +386,9 @@ class GP2E(nn.Module):
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
         c, p4 = self.fused_and_p4(xyz, rgb)
         keys, p4_max = KeysAndMaxOverPoints.apply(p4, self.key.weight)
-        return torch.cat([max_over_points(self._attend(c, keys, xyz)), p4_max], dim=-1)
+        if isinstance(self.position_bias, MLPRelativeBias):
+            g_max = max_over_points(self._attend(c, keys, xyz).transpose(1, 2).flatten(2))
+        else:
+            q, k, v = self._queries_keys_values(c, keys, xyz)
+            g_max = AttentionMaxOverPoints.apply(q, k, v, self.scale).flatten(1)
+        return torch.cat([g_max, p4_max], dim=-1)

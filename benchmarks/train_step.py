@@ -73,9 +73,8 @@ def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim:
     if config.backbone == "gp2e":
         g = config.gp2e
         fused = FUSED_CHANNELS[g.fusion]
-        heads, key_head, value_head = g.num_heads, g.key_dim // g.num_heads, g.value_dim // g.num_heads
-        bias_width = 2 * g.fourier_frequencies if g.position_bias == "fourier" else 0
-        kernel_width = max(key_head + bias_width, value_head)  # the kernel runs q, k, v at one width
+        heads, value_head = g.num_heads, g.value_dim // g.num_heads
+        kernel_width = max(query_head_width(g), value_head)  # the kernel runs q, k, v at one width
         flops["q/k/v projections"] = (
             2.0 * n * (fused * g.key_dim + P4_CHANNELS * g.key_dim + fused * g.value_dim)
         )
@@ -100,15 +99,19 @@ def forward_flops(config: PolicyConfig, points: int, state_dim: int, action_dim:
 ATTENTION_PARTS = ("attention QK^T", "attention AV", "softmax")
 
 
+def query_head_width(g: GP2EConfig) -> int:
+    """Columns of a head's queries and keys: d_k, plus the Fourier bias's 2M."""
+    return g.key_dim // g.num_heads + (2 * g.fourier_frequencies if g.position_bias == "fourier" else 0)
+
+
 def sample_step_flops(config: PolicyConfig, forward: dict[str, float], points: int) -> float:
     """Forward and backward FLOPs per sample; the backward of GP2E's attention as it really runs."""
     if config.backbone != "gp2e" or config.gp2e.position_bias == "mlp":
         return 3 * sum(forward.values())
     g = config.gp2e
     attention = sum(forward[part] for part in ATTENTION_PARTS)
-    key_head = g.key_dim // g.num_heads + (2 * g.fourier_frequencies if g.position_bias == "fourier" else 0)
     rows = g.value_dim  # one row per channel, over all heads
-    attention_backward = rows * points * (3 * 2.0 * key_head + SOFTMAX_FLOPS)
+    attention_backward = rows * points * (3 * 2.0 * query_head_width(g) + SOFTMAX_FLOPS)
     return 3 * (sum(forward.values()) - attention) + attention + attention_backward
 
 

@@ -137,11 +137,15 @@ class AttentionMaxOverPoints(torch.autograd.Function):
         grad_k = grad_scores.transpose(-1, -2) @ scaled_rows
         grad_rows = (grad_scores @ k).mul_(ctx.scale)
         # index_put_ rather than scatter_add_: it has a deterministic CUDA kernel (trainer.deterministic)
-        samples, points = q.shape[0] * q.shape[1], q.shape[2]
-        rows = (torch.arange(samples, device=q.device).unsqueeze(1) * points + index.flatten(0, 1)).flatten()
+        rows = flat_point_rows(index.flatten(0, 1), q.shape[2]).flatten()
         grad_q = torch.zeros(q.shape, dtype=q.dtype, device=q.device)  # contiguous, whatever q's layout
-        grad_q.view(samples * points, -1).index_put_((rows,), grad_rows.flatten(0, 2), accumulate=True)
+        grad_q.view(-1, q.shape[-1]).index_put_((rows,), grad_rows.flatten(0, 2), accumulate=True)
         return grad_q, grad_k, grad_values.transpose(-1, -2).to(v.dtype), None
+
+
+def flat_point_rows(index: torch.Tensor, points: int) -> torch.Tensor:
+    """Rows of a (samples * points, C) view picked by per-sample point indices (samples, K)."""
+    return torch.arange(index.shape[0], device=index.device).unsqueeze(1) * points + index
 
 
 def attention_output(
@@ -232,7 +236,7 @@ class KeysAndMaxOverPoints(torch.autograd.Function):
         grad_p4 = grad_weight = None
         if ctx.needs_input_grad[0]:
             grad_p4 = (grad_keys @ w).to(p4.dtype)
-            rows = torch.arange(batch, device=p4.device).unsqueeze(1) * points + index
+            rows = flat_point_rows(index, points)
             flat = rows * channels + torch.arange(channels, device=p4.device)
             grad_p4.view(-1).index_put_((flat.flatten(),), grad_peak.to(p4.dtype).flatten(), accumulate=True)
             grad_p4 = grad_p4.view(batch, points, channels)

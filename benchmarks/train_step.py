@@ -49,6 +49,7 @@ import torch
 from common.data.source import InMemoryBatchSource
 from common.policy import GP2EConfig, PolicyConfig
 from common.policy.gp2e import FUSED_CHANNELS, P2_CHANNELS, P3_CHANNELS, P4_CHANNELS
+from common.policy.layer_norm_relu import native_library
 from common.policy.pointnet import POINT_CHANNELS
 from learner.trainer import Trainer, TrainerConfig, bf16_is_fast
 
@@ -277,6 +278,9 @@ def main() -> None:
     threads = args.threads or torch.get_num_threads()
     print(f"device {args.device}, {threads} threads, torch {torch.__version__}, N = {args.points}")
     print(f"load average before the run (other processes compete for the cores): {load}")
+    if args.device == "cpu":
+        kernel = "the fused CPU kernel" if native_library() is not None else "PyTorch's ops (no kernel)"
+        print(f"LayerNorm + ReLU in bf16: {kernel} (common.policy.layer_norm_relu); in fp32: PyTorch's ops")
     sizes = base["matmul_sizes"]
     print(f"matmul peaks (best over all runs): fp32 {peaks['fp32'] / 1e9:.1f} at {sizes['fp32']}^3, "
           f"bf16 {peaks['bf16'] / 1e9:.1f} GFLOP/s at {sizes['bf16']}^3 "

@@ -86,7 +86,7 @@ log "  with NVIDIA's CUDA 13 compiler wheels, about 500 MB, which build ManiSkil
 "$VENV/bin/python" -c "import mani_skill2, sapien, torch, ray" \
   || die "the Python dependencies did not install; see the pip output above"
 
-log "building the ManiSkill2 CPU path (Vulkan shim layer, CPU Warp)"
+log "building the ManiSkill2 CPU path (Vulkan shim layer, CPU Warp) and the bf16 LayerNorm+ReLU CPU kernel"
 "$VENV/bin/python" -m common.envs.prepare
 if [ "${GP2E_CUDA:-0}" = 1 ]; then
   log "building ManiSkill2's Warp for GPUs (CUDA, sm_${GP2E_CUDA_ARCHS:-80,90})"

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from common.atomic import write_atomically
+from common.cache import cache_root
 from common.envs.errors import EnvError
 
 CPU_PATH_VERSION = "1"
@@ -48,15 +49,6 @@ SETUP_COMMAND = "bash deploy/setup.sh"
 
 class CpuPathError(EnvError):
     """The CPU path cannot run on this machine; the message says which setup step fixes it."""
-
-
-def cache_root() -> Path:
-    """Project cache (kernels, shaders, SDFs, native builds): $GP2E_CACHE_DIR or ~/.cache/gp2e."""
-    configured = os.environ.get("GP2E_CACHE_DIR")
-    if configured:
-        return Path(configured).expanduser().resolve()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "gp2e"
 
 
 def vulkan_layer_dir() -> Path:

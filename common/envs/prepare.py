@@ -7,13 +7,15 @@ import sys
 
 from common.cli import run_cli
 from common.envs import cpu_path, gpu_path
+from common.policy import layer_norm_relu
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m common.envs.prepare",
-        description="Build the Vulkan shim layer and the CPU build of ManiSkill2's Warp into the project "
-        "cache ($GP2E_CACHE_DIR, default ~/.cache/gp2e). deploy/setup.sh runs this.",
+        description="Build the Vulkan shim layer, the CPU build of ManiSkill2's Warp and the policies' "
+        "bf16 LayerNorm+ReLU CPU kernel into the project cache ($GP2E_CACHE_DIR, default ~/.cache/gp2e). "
+        "deploy/setup.sh runs this.",
     )
     parser.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
     parser.add_argument("--cuda", action="store_true",
@@ -31,6 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     archs = gpu_path.parse_archs(args.cuda_archs)
     if not args.where:
         cpu_path.prepare(force=args.force)
+        try:
+            layer_norm_relu.build_library(force=args.force)
+        except layer_norm_relu.LayerNormReLUBuildError as error:
+            print(f"LayerNorm+ReLU kernel not built, bf16 training on a CPU uses PyTorch's ops: {error}")
         if args.cuda:
             library = gpu_path.build_warp_cuda(archs, force=args.force)
             if args.check_kernels:
@@ -39,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"NVRTC compiled {len(modules)} kernel modules for "
                       f"{', '.join(f'sm_{arch}' for arch in archs)}: {', '.join(modules)}")
     print(f"cache: {cpu_path.cache_root()}\nvulkan layer: {cpu_path.vulkan_layer_dir()}\n"
-          f"warp cpu build: {cpu_path.warp_cpu_dir()}")
+          f"warp cpu build: {cpu_path.warp_cpu_dir()}\n"
+          f"LayerNorm+ReLU kernel: {layer_norm_relu.library_path()}")
     if args.cuda:
         print(f"warp cuda build: {gpu_path.warp_cuda_library(archs)}")
     return 0

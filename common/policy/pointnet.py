@@ -14,12 +14,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.policy.layer_norm_relu import LayerNormReLU, fused_layer_norm_relu_applies
+
 POINT_CHANNELS = 6
 LAYER_NORM_EPS = 1e-6
 
 
 class PointwiseBlock(nn.Sequential):
-    """Kernel-1 convolution without bias, LayerNorm over channels, ReLU; applied to each point alike."""
+    """Kernel-1 convolution without bias, LayerNorm over channels, ReLU; applied to each point alike.
+
+    In bf16 on a CPU the LayerNorm and ReLU run as one native kernel (``layer_norm_relu``): it sums
+    LayerNorm's weight and bias gradients in fp32, where PyTorch's sums them in bf16."""
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__(
@@ -27,6 +32,13 @@ class PointwiseBlock(nn.Sequential):
             nn.LayerNorm(out_channels, eps=LAYER_NORM_EPS),
             nn.ReLU(inplace=True),
         )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        linear, norm, relu = self
+        pre_norm = linear(x)
+        if fused_layer_norm_relu_applies(pre_norm, norm.weight, norm.bias):
+            return LayerNormReLU.apply(pre_norm, norm.weight, norm.bias, norm.eps)
+        return relu(norm(pre_norm))
 
 
 def point_features(xyz: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:

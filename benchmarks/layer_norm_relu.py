@@ -72,14 +72,15 @@ def main() -> None:
     _, _, reference = timed_step(pytorch_ops, x.float(), weight, bias, grad.float())
     functions = {"PyTorch's ops": pytorch_ops, "fused kernel": fused_kernel}
     times = {name: {"forward": [], "backward": []} for name in functions}
-    errors = {}
+    last_grads = {}
     for repeat in range(args.repeats + 1):
         for name, function in functions.items():
-            forward, backward, grads = timed_step(function, x, weight, bias, grad)
+            forward, backward, last_grads[name] = timed_step(function, x, weight, bias, grad)
             if repeat:  # the first is a warm-up
                 times[name]["forward"].append(forward)
                 times[name]["backward"].append(backward)
-            errors[name] = [relative_error(g, r) for g, r in zip(grads, reference, strict=True)]
+    errors = {name: [relative_error(g, r) for g, r in zip(grads, reference, strict=True)]
+              for name, grads in last_grads.items()}
 
     print(f"bf16 LayerNorm + ReLU, {args.rows} x {args.channels}, {args.threads} threads, "
           f"{args.repeats} repeats, torch {torch.__version__}")

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from common.atomic import write_atomically
-from common.cache import cache_root
+from common.cache import cache_root, run_build_step
 from common.envs.errors import EnvError
 
 CPU_PATH_VERSION = "1"
@@ -73,13 +73,6 @@ def _installed_warp_dir() -> Path:
     return Path(spec.origin).parent / "warp"
 
 
-def run_build_step(cmd: list[str], error: type[EnvError] = CpuPathError) -> None:
-    """Run one compiler or linker command of a native build; ``error`` with its output's tail if it fails."""
-    result = subprocess.run(cmd, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise error(f"{Path(cmd[0]).name} failed:\n{(result.stderr or result.stdout)[-4000:]}")
-
-
 def _publish_dir(staging: Path, target: Path) -> None:
     """Replace ``target`` by the finished ``staging`` dir so readers never see a half-built one."""
     if target.exists():
@@ -102,7 +95,7 @@ def build_vulkan_layer(force: bool = False) -> Path:
     staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=".vulkan-layer-"))
     library = staging / "libgp2e_external_semaphore_shim.so"
     run_build_step(["gcc", "-O2", "-shared", "-fPIC", "-fvisibility=hidden", "-Wl,-Bsymbolic",
-                    "-o", str(library), str(SHIM_SOURCE)])
+                    "-o", str(library), str(SHIM_SOURCE)], CpuPathError)
     manifest = (
         "{\n"
         '  "file_format_version": "1.1.2",\n'
@@ -177,9 +170,9 @@ def build_warp_cpu(force: bool = False) -> Path:
     _patch_native_sources(staging_native)
     object_file = staging_native / "warp.cpp.o"
     run_build_step(["g++", *CPU_COMPILE_FLAGS, f"-I{staging_native}", "-c",
-                    str(staging_native / "warp.cpp"), "-o", str(object_file)])
+                    str(staging_native / "warp.cpp"), "-o", str(object_file)], CpuPathError)
     staging_lib = root / ".warp.so.partial"
-    run_build_step(["g++", "-shared", "-o", str(staging_lib), str(object_file)])
+    run_build_step(["g++", "-shared", "-o", str(staging_lib), str(object_file)], CpuPathError)
     object_file.unlink()
     _publish_dir(staging_native, root / "native")
     library.parent.mkdir(parents=True, exist_ok=True)
@@ -356,9 +349,9 @@ def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify
     if verify_fp:
         flags.append("-DWP_VERIFY_FP")
     object_file = f"{cpp_path}.o"
-    run_build_step(["g++", *flags, f"-I{native_dir}", "-c", str(cpp_path), "-o", object_file])
+    run_build_step(["g++", *flags, f"-I{native_dir}", "-c", str(cpp_path), "-o", object_file], CpuPathError)
     partial = f"{dll_path}.partial"
-    run_build_step(["g++", "-shared", "-o", partial, object_file])
+    run_build_step(["g++", "-shared", "-o", partial, object_file], CpuPathError)
     os.replace(partial, dll_path)
 
 

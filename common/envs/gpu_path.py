@@ -34,6 +34,7 @@ import types
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.cache import run_build_step
 from common.envs import cpu_path
 from common.envs.errors import EnvError
 
@@ -177,7 +178,7 @@ def build_warp_cuda(archs: tuple[int, ...] = DEFAULT_ARCHS, toolkit: CudaToolkit
         shutil.copytree(cpu_path._installed_warp_dir() / "native", native)
         patch_cuda_sources(native)
         cu_object, cpp_object = staging / "warp.cu.o", staging / "warp.cpp.o"
-        build = cpu_path.run_build_step
+        build = run_build_step
         build([str(toolkit.nvcc), "-O3", "--compiler-options", "-fPIC", *gencode_flags(archs),
                "--use_fast_math", "-DWP_CUDA", f"-I{native}", "-o", str(cu_object), "-c",
                str(native / "warp.cu")], GpuPathError)

@@ -23,13 +23,12 @@ import logging
 import os
 import platform
 import shutil
-import subprocess
 import tempfile
 from pathlib import Path
 
 import torch
 
-from common.cache import cache_root
+from common.cache import cache_root, run_build_step
 
 logger = logging.getLogger(__name__)
 
@@ -74,10 +73,7 @@ def build_library(force: bool = False) -> Path:
     descriptor, staging = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     os.close(descriptor)
     try:
-        command = ["gcc", *COMPILE_FLAGS, "-o", staging, str(SOURCE)]
-        result = subprocess.run(command, capture_output=True, text=True)
-        if result.returncode != 0:
-            raise LayerNormReLUBuildError(f"gcc failed:\n{(result.stderr or result.stdout)[-2000:]}")
+        run_build_step(["gcc", *COMPILE_FLAGS, "-o", staging, str(SOURCE)], LayerNormReLUBuildError)
         os.replace(staging, target)  # concurrent builders write identical files; the last rename wins
     finally:
         Path(staging).unlink(missing_ok=True)

@@ -139,12 +139,12 @@ int layer_norm_relu_backward(const uint16_t *restrict grad_out, const uint16_t *
                              const float *restrict weight, const float *restrict bias, int64_t rows,
                              int64_t channels, uint16_t *restrict grad_x, float *restrict grad_weight,
                              float *restrict grad_bias, int threads) {
-    /* per thread: weight gradient, bias gradient, two scratch rows */
+    /* per thread: weight gradient, bias gradient, two scratch rows; zeroed, so the sums below may run
+       over threads the team did not get */
     float *buffers = calloc((size_t)threads * 4 * (size_t)channels, sizeof *buffers);
     if (buffers == NULL) {
         return -1;
     }
-    int used = 1;
 #pragma omp parallel num_threads(threads)
     {
         float *own = buffers + (size_t)omp_get_thread_num() * 4 * (size_t)channels;
@@ -152,12 +152,10 @@ int layer_norm_relu_backward(const uint16_t *restrict grad_out, const uint16_t *
         thread_rows(rows, &begin, &end);
         differentiate_rows(grad_out, x, mean, rstd, weight, bias, begin, end, channels, grad_x, own,
                            own + channels, own + 2 * channels, own + 3 * channels);
-#pragma omp single
-        used = omp_get_num_threads();
     }
     for (int64_t c = 0; c < channels; ++c) {
         float weight_sum = 0.0f, bias_sum = 0.0f;
-        for (int t = 0; t < used; ++t) {
+        for (int t = 0; t < threads; ++t) {
             weight_sum += buffers[(size_t)t * 4 * (size_t)channels + c];
             bias_sum += buffers[(size_t)t * 4 * (size_t)channels + channels + c];
         }

@@ -69,6 +69,39 @@ def adjusted_standard_error(successes: int, episodes: int) -> float:
     return math.sqrt(adjusted_rate * (1.0 - adjusted_rate) / (episodes + 2))
 
 
+@dataclass(frozen=True)
+class Trend:
+    """A success curve's slope over a few evaluations, in success per 1,000 gradient steps."""
+
+    slope: float
+    standard_error: float
+    upper: float
+    """slope + z standard errors: the fastest rise the window still allows."""
+
+
+def success_trend(points: Sequence[tuple[int, int, int]], z: float) -> Trend:
+    """Least-squares slope of success rate against step over ``(step, successes, episodes)`` points, each
+    weighted by its episodes, with the binomial standard error of the window's pooled rate (one success
+    and one failure added, so 0/n and n/n do not make it zero). With every point at one step the slope is
+    0 and its error infinite: nothing can be said."""
+    if len(points) < 2:
+        raise ValueError(f"a trend needs at least two evaluations, got {len(points)}")
+    for _, successes, episodes in points:
+        _check_counts(successes, episodes)
+    total = sum(episodes for _, _, episodes in points)
+    x_mean = sum(episodes * step / 1000.0 for step, _, episodes in points) / total
+    y_mean = sum(successes for _, successes, _ in points) / total
+    sxx = sum(episodes * (step / 1000.0 - x_mean) ** 2 for step, _, episodes in points)
+    if sxx == 0.0:
+        return Trend(0.0, math.inf, math.inf)
+    sxy = sum(episodes * (step / 1000.0 - x_mean) * (successes / episodes - y_mean)
+              for step, successes, episodes in points)
+    pooled = (sum(successes for _, successes, _ in points) + 1) / (total + 2)
+    slope = sxy / sxx
+    standard_error = math.sqrt(pooled * (1.0 - pooled) / sxx)
+    return Trend(slope, standard_error, slope + z * standard_error)
+
+
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (n - 1) across seeds; the deviation is NaN for a single value."""
     if not values:

@@ -15,7 +15,7 @@ from common.config import ConfigError, apply_overrides, from_dict, load_toml
 from common.envs import TASKS, EnvConfig
 from common.policy import PolicyConfig
 from evaluator.service import EvalConfig
-from learner.controller import ControllerConfig
+from learner.controller import ControllerConfig, scaled
 from learner.trainer import TrainerConfig
 
 
@@ -135,12 +135,12 @@ def _quickstart_trainer() -> TrainerConfig:
 
 
 def _quickstart_controller() -> ControllerConfig:
-    return ControllerConfig(patience=3, drop_k=2, min_evals=3, stage_one_max_steps=2000,
+    return ControllerConfig(window=5, patience=3, drop_k=2, min_evals=3, stage_one_max_steps=2000,
                             stage_two_max_steps=1000)
 
 
 def _quickstart_eval() -> EvalConfig:
-    return EvalConfig(episodes=10, eval_every=5, num_actors=2, max_episode_steps=200)
+    return EvalConfig(episodes=10, eval_every=2, num_actors=2, max_episode_steps=200)
 
 
 @dataclass
@@ -161,6 +161,37 @@ class RunConfig:
             raise ConfigError(f"trainer.batch_size: {self.trainer.batch_size} cannot be split over "
                               f"data_parallel.workers = {self.data_parallel.workers}; use at most "
                               f"{self.trainer.batch_size} workers")
+
+
+def unreachable_decisions(config: RunConfig) -> list[str]:
+    """Why the controller could not end a stage by a plateau or drop before its step budget, one line per
+    stage (empty: it can). Such a run switches and stops by budget alone, so its "automatic" switch is a
+    step count; the lines name the keys to change."""
+    controller, every = config.controller, config.eval.eval_every
+    ceiling = config.run.max_steps
+    stage_one_budget = min(ceiling, controller.stage_one_max_steps or ceiling)
+    stages = [(1, stage_one_budget, config.trainer.updates_per_round, "controller.stage_one_max_steps")]
+    if controller.two_stage:
+        stage_two_budget = controller.stage_two_max_steps or max(0, ceiling - stage_one_budget)
+        stage_two_updates = scaled(config.trainer.updates_per_round, controller.updates_scale)
+        stages.append((2, stage_two_budget, stage_two_updates, "controller.stage_two_max_steps"))
+    rule_keys = ("controller.window, controller.min_evals" if controller.rule == "trend"
+                 else "controller.patience, controller.drop_k, controller.min_evals")
+    lines = []
+    for stage, budget, updates, budget_key in stages:
+        if stage == 1 and controller.force_switch_at_eval is not None:
+            continue
+        steps_per_version = every * updates
+        before_budget = max(0, math.ceil(budget / steps_per_version) - 1)
+        needed = controller.evaluations_to_decide(stage)
+        if before_budget < needed:
+            lines.append(
+                f"no plateau or drop can end stage {stage} before its budget: a version every "
+                f"{steps_per_version:,} steps (eval.eval_every {every} x {updates} updates per round) "
+                f"gives {before_budget} evaluations before {budget_key} = {budget:,}, and the "
+                f"{controller.rule} rule needs {needed} ({rule_keys}); evaluate more often or raise the "
+                "budget")
+    return lines
 
 
 def _merge(defaults: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:

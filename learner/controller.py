@@ -6,7 +6,24 @@ as its Fig. 5; this controller picks it from the success rates the evaluator rep
 (no Ray, no torch): the learner feeds it one ``EvalResult`` per evaluated version and acts on the
 ``Decision`` it returns.
 
-Rules, per stage:
+Two rule sets decide when a stage has stopped improving (``rule``); the step budgets end a stage under
+either. ``trend`` (the default) judges the curve's recent slope; ``peak`` compares each estimate with the
+stage's peak, pair by pair. ``python -m learner.controller_study`` measures both on simulated curves:
+with 10-20 episodes per version the pairwise rules rarely see a plateau before a budget, because one
+estimate's noise band is wider than the changes they look for.
+
+Trend rule, per stage:
+
+* Over the last ``window`` evaluations of the stage, a least-squares line of success rate against
+  gradient step, each evaluation weighted by its episodes, and its slope's standard error from the
+  window's pooled rate (Agresti-Caffo adjusted, so 0/n and n/n do not collapse it). Pooling the window's
+  episodes is what makes a slow change visible that no single pair of estimates shows.
+* Upper bound of the slope = slope + ``trend_z`` standard errors, in success per 1,000 steps.
+* Drop past the peak: the upper bound is below zero (the curve is falling).
+* Plateau: the upper bound is below ``min_slope`` (the curve is no longer rising by that much).
+* The same ``min_evals`` and ``min_peak_success`` gates as below.
+
+Peak rule (``rule = "peak"``), per stage:
 
 * New peak: a rate above the current peak by more than ``margin`` *and* by more than the noise band.
   The peak is a reference that only moves on a new peak, so a slow rise accumulates until it counts,
@@ -46,11 +63,12 @@ from typing import Any, Literal
 
 from common.contracts import EvalResult, Trigger
 from common.jsonl import JsonlAppender, read_jsonl
-from evaluator.stats import adjusted_standard_error
+from evaluator.stats import Trend, adjusted_standard_error, success_trend
 
 logger = logging.getLogger(__name__)
 
 Action = Literal["continue", "switch_to_stage_two", "stop"]
+RULES = ("trend", "peak")
 STATE_FORMAT = 1
 BUDGET_STOP_WORDS = "step budget reached"
 
@@ -65,6 +83,15 @@ def stop_was_a_budget(history: list[dict[str, Any]]) -> bool:
 class ControllerConfig:
     """When to switch to stage two and when to stop; the ``[controller]`` table of a run config."""
 
+    rule: str = "trend"
+    """How a plateau or drop is recognised: "trend" (slope over the last ``window`` evaluations) or
+    "peak" (each evaluation against the stage's peak: ``margin``, ``patience``, ``drop_k``, ``noise_z``)."""
+    window: int = 8
+    """Trend rule: the last evaluations of the stage whose pooled slope is judged."""
+    min_slope: float = 0.05
+    """Trend rule: a stage whose slope's upper bound is below this (success per 1,000 steps) has plateaued."""
+    trend_z: float = 1.0
+    """Trend rule: the slope's upper bound is the slope plus this many standard errors."""
     margin: float = 0.02
     """Smallest rise over the peak that counts as a new peak (it must also clear the noise band)."""
     patience: int = 5
@@ -93,6 +120,13 @@ class ControllerConfig:
     """False: a stage-one plateau, drop or budget stops the run (the paper's ablations without #F)."""
 
     def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ValueError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
+        if self.window < 2:
+            raise ValueError(f"window must be at least 2 (a slope needs two evaluations), got {self.window}")
+        if not math.isfinite(self.min_slope) or not math.isfinite(self.trend_z) or self.trend_z < 0.0:
+            raise ValueError(f"min_slope must be finite and trend_z finite and >= 0, got {self.min_slope}, "
+                             f"{self.trend_z}")
         at_least_one = {"patience": self.patience, "drop_k": self.drop_k, "min_evals": self.min_evals}
         for name, value in at_least_one.items():
             if value < 1:
@@ -114,6 +148,14 @@ class ControllerConfig:
         for name, value in {"batch_scale": self.batch_scale, "updates_scale": self.updates_scale}.items():
             if value <= 0.0:
                 raise ValueError(f"{name} must be positive, got {value}")
+
+
+    def evaluations_to_decide(self, stage: int) -> int:
+        """The fewest evaluations of a stage after which a plateau or drop can end it. Stage two's peak
+        starts at the reloaded best, so under the peak rule its first evaluation can already count."""
+        if self.rule == "trend":
+            return max(self.min_evals, self.window)
+        return max(self.min_evals, min(self.patience, self.drop_k) + (1 if stage == 1 else 0))
 
 
 @dataclass(frozen=True)
@@ -172,6 +214,7 @@ class Controller:
         self._evals_since_peak = 0
         self._consecutive_drops = 0
         self._last_by_stage: dict[int, EvalResult] = {}
+        self._stage_results: list[EvalResult] = []
         self._stage_two_origin_step: int | None = None
         self._history: list[dict[str, Any]] = []
 
@@ -286,6 +329,7 @@ class Controller:
         rate = result.success_rate
         previous_peak = self._peak
         self._evals_in_stage += 1
+        self._stage_results.append(result)
         numbers: dict[str, Any] = {"success_rate": rate}
         if previous_peak is None:
             new_peak = True
@@ -302,7 +346,12 @@ class Controller:
             self._evals_since_peak = 0
         else:
             self._evals_since_peak += 1
-        progress = self._describe_progress(result, previous_peak, numbers)
+        trend = self._window_trend()
+        if trend is not None:
+            numbers |= {"slope": trend.slope, "slope_standard_error": trend.standard_error,
+                        "slope_upper": trend.upper, "window_versions": [r.version for r in self._window()]}
+        progress = (self._describe_progress(result, previous_peak, numbers) if config.rule == "peak"
+                    else self._describe_trend(result, trend))
         self._update_best(result)
         numbers |= {
             "evals_in_stage": self._evals_in_stage,
@@ -350,6 +399,25 @@ class Controller:
             )
         return text
 
+    def _window(self) -> list[EvalResult]:
+        return self._stage_results[-self.config.window:]
+
+    def _window_trend(self) -> Trend | None:
+        """The trend over the last ``window`` evaluations of the stage, once there are that many."""
+        if self.config.rule != "trend" or len(self._stage_results) < self.config.window:
+            return None
+        return success_trend([(r.step, r.successes, r.episodes) for r in self._window()], self.config.trend_z)
+
+    def _describe_trend(self, result: EvalResult, trend: Trend | None) -> str:
+        """One sentence on the stage's slope, with the bounds it is held against."""
+        if trend is None:
+            return (f"{result.describe()}: {len(self._stage_results)} of the {self.config.window} "
+                    f"evaluations a trend needs")
+        window = self._window()
+        return (f"{result.describe()}: slope {trend.slope:+.3f} per 1,000 steps over versions "
+                f"{window[0].version}-{window[-1].version}, at most {trend.upper:+.3f} "
+                f"(a plateau below {self.config.min_slope:+.3f}, a drop below 0)")
+
     def _budget_trigger(self, result: EvalResult) -> str | None:
         """Why the current stage's step budget ends it at this result, or None."""
         config = self.config
@@ -377,6 +445,8 @@ class Controller:
             return Trigger.STEP_BUDGET, budget
         if self._evals_in_stage < config.min_evals or not self._learning_started():
             return None
+        if config.rule == "trend":
+            return self._trend_trigger()
         if self._consecutive_drops >= config.drop_k:
             shortfall = self._best.success_rate - result.success_rate
             return Trigger.DROP_PAST_PEAK, (
@@ -390,6 +460,21 @@ class Controller:
                 f"(peak {self._peak.describe()} of stage {self._peak.stage}; latest {result.describe()}, "
                 f"a new peak needed > {numbers['new_peak_above']:.3f})"
             )
+        return None
+
+    def _trend_trigger(self) -> tuple[Trigger, str] | None:
+        trend = self._window_trend()
+        if trend is None:
+            return None
+        window = self._window()
+        span = (f"over versions {window[0].version}-{window[-1].version} (steps {window[0].step}-"
+                f"{window[-1].step}, {sum(r.episodes for r in window)} episodes)")
+        slope = f"slope {trend.slope:+.3f} per 1,000 steps, at most {trend.upper:+.3f}"
+        if trend.upper < 0.0:
+            return Trigger.DROP_PAST_PEAK, f"drop past the peak: success is falling {span}: {slope} < 0"
+        if trend.upper < self.config.min_slope:
+            return Trigger.PLATEAU, (f"plateau: success no longer rises {span}: {slope} < "
+                                     f"min_slope {self.config.min_slope:+.3f}")
         return None
 
     def reopen_if_budget_raised(self) -> str:
@@ -424,6 +509,7 @@ class Controller:
         self._batch_size, self._updates_per_round = batch_size, updates
         self._peak = reload
         self._evals_in_stage = self._evals_since_peak = self._consecutive_drops = 0
+        self._stage_results = []
         self._stage_two_origin_step = result.step
         return Decision(
             "switch_to_stage_two",
@@ -492,6 +578,7 @@ class Controller:
             "evals_since_peak": self._evals_since_peak,
             "consecutive_drops": self._consecutive_drops,
             "last_by_stage": {str(stage): plain(last) for stage, last in self._last_by_stage.items()},
+            "stage_results": [plain(result) for result in self._stage_results],
             "stage_two_origin_step": self._stage_two_origin_step,
         }
 
@@ -521,3 +608,10 @@ class Controller:
         self._last_by_stage = {int(stage): result(last) for stage, last in state["last_by_stage"].items()}
         self._stage_two_origin_step = state["stage_two_origin_step"]
         self._history = copy.deepcopy(state["history"])
+        if "stage_results" in state:
+            self._stage_results = [EvalResult(**data) for data in state["stage_results"]]
+        else:  # logs from before the trend rule: the stage's own observations, none after a stop
+            self._stage_results = [EvalResult(**record["result"]) for record in self._history
+                                   if record["result"]["stage"] == self._stage
+                                   and record["decision"].get("trigger") != Trigger.LATE_RESULT
+                                   and not record["decision"]["reason"].startswith("run already stopped")]

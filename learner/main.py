@@ -26,7 +26,7 @@ from common.atomic import write_atomically
 from common.cli import USER_ERRORS, run_cli
 from common.config import ConfigError, apply_overrides, from_dict
 from common.run_files import RunFiles
-from learner.config import RunConfig, describe_keys, load_run_config
+from learner.config import RunConfig, describe_keys, load_run_config, unreachable_decisions
 
 logger = logging.getLogger("learner")
 RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
@@ -130,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         config = load_run_config(args.config, args.overrides)
         run_dir = new_run_dir(config, args.run_dir)
+    for line in unreachable_decisions(config):
+        print(f"[learner] warning: {line}", file=sys.stderr, flush=True)
     address = args.address or os.environ.get("RAY_ADDRESS") or config.ray.address
     if config.run.torch_threads > 0:
         import torch

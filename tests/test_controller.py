@@ -38,7 +38,8 @@ class Driver:
 
 
 def make_driver(episodes: int = 100, log_path=None, **overrides) -> Driver:
-    config = ControllerConfig(**overrides)
+    """A driver under the peak rule unless ``rule`` says otherwise (the trend rule's tests say so)."""
+    config = ControllerConfig(**{"rule": "peak", **overrides})
     return Driver(Controller(config, batch_size=256, updates_per_round=500, log_path=log_path), episodes)
 
 
@@ -285,7 +286,7 @@ def test_eval_result_validates(bad):
 
 # Peak at version 3, plateau switch at version 7 (reloading version 5), new stage-two peaks, then a stop.
 CURVE = (20, 40, 60, 60, 61, 59, 60, 60, 70, 72, 71, 69, 70, 70, 70, 70)
-CURVE_CONFIG = {"patience": 4, "stage_two_max_steps": 20 * STEPS_PER_EVAL}
+CURVE_CONFIG = {"rule": "peak", "patience": 4, "stage_two_max_steps": 20 * STEPS_PER_EVAL}
 CURVE_SWITCH_INDEX = 6
 
 
@@ -558,3 +559,88 @@ def test_a_peak_beyond_reach_is_said_to_be_so():
     assert "out of reach with this many episodes per evaluation" in level.reason
     _, _, _, low = make_driver(episodes=100).feed(10, 20, 30, 30)
     assert "out of reach" not in low.reason
+
+
+def trend_driver(log_path=None, **overrides) -> Driver:
+    """The trend rule at 100 episodes per version and 500 steps between versions."""
+    return make_driver(log_path=log_path, **{"rule": "trend", "window": 5, "min_slope": 0.05, **overrides})
+
+
+def test_trend_rule_keeps_a_rising_curve_in_stage_one():
+    decisions = trend_driver().feed(10, 20, 30, 40, 50, 60, 70, 80, 90)
+    assert set(actions(decisions)) == {"continue"}
+    assert "slope +0.200 per 1,000 steps" in decisions[-1].reason
+
+
+def test_trend_rule_switches_once_the_window_is_flat():
+    decisions = trend_driver().feed(20, 40, 60, 80, 80, 80, 80, 80, 80, 80)
+    switch_at = actions(decisions).index("switch_to_stage_two")
+    assert switch_at == 7  # the first window of five that holds only the plateau
+    assert decisions[switch_at].trigger is Trigger.PLATEAU
+    assert "plateau: success no longer rises over versions 4-8" in decisions[switch_at].reason
+    assert decisions[switch_at].reload_version == 4  # the first version at the plateau's rate
+
+
+def test_trend_rule_calls_a_falling_window_a_drop():
+    decisions = trend_driver().feed(30, 60, 90, 80, 70, 60)
+    assert actions(decisions) == ["continue"] * 5 + ["switch_to_stage_two"]
+    assert decisions[-1].trigger is Trigger.DROP_PAST_PEAK
+    assert "success is falling over versions 2-6" in decisions[-1].reason
+    assert decisions[-1].reload_version == 3
+
+
+def test_trend_rule_waits_for_a_full_window_and_for_learning():
+    driver = trend_driver(window=4, min_evals=2)
+    first = driver.feed(0, 0, 0, 0, 0, 0)
+    assert set(actions(first)) == {"continue"}
+    assert "3 of the 4 evaluations a trend needs" in first[2].reason
+    assert "min_peak_success" in first[-1].reason
+
+
+def test_trend_rule_stage_two_judges_its_own_evaluations():
+    driver = trend_driver(stage_two_max_steps=100 * STEPS_PER_EVAL)
+    driver.feed(20, 40, 60, 80, 80, 80, 80, 80)
+    assert driver.controller.stage == 2
+    decisions = driver.feed(80, 80, 80, 80)
+    assert "of the 5 evaluations a trend needs" in decisions[-1].reason
+    assert actions(driver.feed(80)) == ["stop"]
+    assert driver.controller.history[-1]["numbers"]["window_versions"] == [9, 10, 11, 12, 13]
+
+
+@pytest.mark.parametrize("cut", [3, 6, 9])
+def test_trend_rule_resumes_with_the_same_window(tmp_path, cut):
+    curve = (20, 40, 60, 80, 82, 79, 80, 81, 80, 80, 78, 80, 80, 79)
+    expected = trend_driver().feed(*curve)
+    log_path = tmp_path / "controller.jsonl"
+    first = trend_driver(log_path=log_path)
+    before = first.feed(*curve[:cut])
+    config = first.controller.config
+    resumed = Driver(Controller.resume(config, 256, 500, log_path))
+    resumed.version = first.version
+    assert before + resumed.feed(*curve[cut:]) == expected
+
+
+def test_a_log_without_the_window_rebuilds_it_from_the_history(tmp_path):
+    log_path = tmp_path / "controller.jsonl"
+    driver = trend_driver(log_path=log_path)
+    driver.feed(20, 40, 60, 80, 80, 80)
+    records = read_jsonl(log_path)
+    for record in records:
+        del record["state"]["stage_results"]
+    log_path.write_text("".join(json.dumps(record) + "\n" for record in records))
+    resumed = Controller.resume(driver.controller.config, 256, 500, log_path)
+    assert resumed.state_dict()["stage_results"] == driver.controller.state_dict()["stage_results"]
+
+
+def test_unknown_rule_and_short_window_are_refused():
+    with pytest.raises(ValueError, match="rule must be one of trend, peak"):
+        ControllerConfig(rule="vibes")
+    with pytest.raises(ValueError, match="window must be at least 2"):
+        ControllerConfig(window=1)
+
+
+def test_evaluations_to_decide_per_rule_and_stage():
+    trend = ControllerConfig(rule="trend", window=8, min_evals=3)
+    assert trend.evaluations_to_decide(1) == trend.evaluations_to_decide(2) == 8
+    peak = ControllerConfig(rule="peak", patience=3, drop_k=2, min_evals=1)
+    assert (peak.evaluations_to_decide(1), peak.evaluations_to_decide(2)) == (3, 2)

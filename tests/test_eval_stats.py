@@ -14,6 +14,7 @@ from evaluator.stats import (
     format_table,
     mean_std,
     paired_comparison,
+    success_trend,
     wilson_interval,
 )
 
@@ -149,3 +150,23 @@ def test_difference_interval_matches_newcombes_worked_example():
     assert (round(low, 4), round(high, 4)) == (0.0524, 0.3339)
     low, high = difference_interval(0, 10, 10, 10)
     assert -1.0 <= low < high < 0
+
+
+def test_success_trend_is_the_episode_weighted_least_squares_slope():
+    points = [(1000, 10, 100), (2000, 30, 100), (3000, 50, 100)]
+    trend = success_trend(points, z=1.0)
+    assert trend.slope == pytest.approx(0.2)  # +0.20 success per 1,000 steps
+    pooled = 91 / 302  # the window's 90 successes in 300 episodes, one success and one failure added
+    assert trend.standard_error == pytest.approx(math.sqrt(pooled * (1 - pooled) / 200))
+    assert trend.upper == pytest.approx(trend.slope + trend.standard_error)
+    heavier_end = success_trend([(1000, 10, 100), (2000, 30, 100), (3000, 500, 1000)], z=1.0)
+    assert heavier_end.slope == pytest.approx(0.2)  # a straight line stays straight whatever the weights
+
+
+def test_success_trend_never_claims_certainty_from_a_flat_count():
+    flat = success_trend([(500, 0, 10), (1000, 0, 10), (1500, 0, 10)], z=2.0)
+    assert flat.slope == 0.0 and flat.standard_error > 0.0 and flat.upper > 0.0
+    same_step = success_trend([(500, 1, 10), (500, 9, 10)], z=1.0)
+    assert same_step.upper == math.inf
+    with pytest.raises(ValueError, match="at least two"):
+        success_trend([(500, 1, 10)], z=1.0)

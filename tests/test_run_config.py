@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError, to_dict
-from learner.config import load_run_config
+from learner.config import load_run_config, unreachable_decisions
 
 
 @pytest.mark.parametrize("override, key", [
@@ -53,3 +53,29 @@ def test_the_written_out_quickstart_is_the_default_run():
     code alone would make it lie."""
     written = load_run_config([Path(__file__).resolve().parents[1] / "configs" / "quickstart.toml"])
     assert to_dict(written) == to_dict(load_run_config([]))
+
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CANARY_IV = [CONFIGS / "results" / "canary_learn.toml", CONFIGS / "methods" / "method_IV.toml",
+             CONFIGS / "results" / "canary_cpu_trainer.toml"]
+
+
+def test_a_cadence_too_sparse_to_decide_is_named_with_its_keys():
+    """The canary recipe before issue 44: a version every 2,000 steps, so only budgets could end a stage."""
+    lines = unreachable_decisions(load_run_config(CANARY_IV))
+    assert len(lines) == 2
+    assert lines[0].startswith("no plateau or drop can end stage 1 before its budget: a version every "
+                               "2,000 steps")
+    assert "2 evaluations before controller.stage_one_max_steps = 5,600" in lines[0]
+    assert "the trend rule needs 5 (controller.window, controller.min_evals)" in lines[0]
+    assert "controller.stage_two_max_steps = 2,400" in lines[1]
+    peak = unreachable_decisions(load_run_config(CANARY_IV, ["controller.rule=peak"]))
+    assert "controller.patience, controller.drop_k, controller.min_evals" in peak[0]
+
+
+def test_the_shipped_decision_configs_can_decide():
+    assert unreachable_decisions(load_run_config([])) == []
+    decide = load_run_config([*CANARY_IV, CONFIGS / "results" / "canary_decide.toml"])
+    assert unreachable_decisions(decide) == []
+    forced = load_run_config(CANARY_IV, ["controller.force_switch_at_eval=1", "controller.two_stage=false"])
+    assert unreachable_decisions(forced) == []

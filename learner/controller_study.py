@@ -1,0 +1,314 @@
+"""``python -m learner.controller_study``: the stage-switch rules on success curves whose truth is known.
+
+A run's controller sees a success curve only through a few episodes per weights version. This study
+draws synthetic stage-one curves of the shapes real runs show, draws each version's successes from a
+binomial at the episodes per version a run evaluates, feeds them to the real ``Controller`` and scores
+what it decided against the truth it could not see:
+
+- ``plateau``: a saturating rise that comes within 0.02 of its final level at a known step;
+- ``peak``: the same rise up to a peak, then a linear decline (overfitting);
+- ``flat``: a noisy curve that never moves (its plateau is at the first evaluation);
+- ``rising``: a straight rise over the whole budget (+0.3 to +0.55): a switch before the budget is false.
+
+Per rule set and family it reports how often the stage ends by a plateau or drop before the step
+budget, the detection delay after the true plateau or peak (versions and steps), and the regret of
+the checkpoint the stage hands on (the best version by the controller's estimates): the best true
+success over the budget's versions minus the chosen version's true success. Every rule set sees the
+same curves and the same draws, so their differences are not sampling noise between them.
+
+The cadence comes from a run config (``--config``, layered like ``learner.main``'s): steps per version =
+``eval.eval_every`` x ``trainer.updates_per_round``, ``eval.episodes`` per version, the stage-one budget
+``controller.stage_one_max_steps``. ``--episodes`` and ``--steps-per-version`` override it, to study
+another evaluation budget. ``--replay RUN_DIR`` instead feeds a finished run's own stage-one
+evaluations to each rule set and says what it would have decided.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import random
+import statistics
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.atomic import write_atomically
+from common.cli import run_cli
+from common.config import ConfigError
+from common.contracts import EvalResult, Trigger
+from learner.controller import Controller, ControllerConfig
+
+FAMILIES = ("plateau", "peak", "flat", "rising")
+PLATEAU_TOLERANCE = 0.02
+"""A saturating curve has reached its plateau once it is within this of its final level."""
+DECIDING_TRIGGERS = (Trigger.PLATEAU, Trigger.DROP_PAST_PEAK)
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One true stage-one curve at the evaluated steps, and where it stopped improving (None: never)."""
+
+    family: str
+    steps: tuple[int, ...]
+    rates: tuple[float, ...]
+    change_step: int | None
+
+
+@dataclass(frozen=True)
+class Cadence:
+    """When a stage is evaluated and on how many episodes."""
+
+    episodes: int
+    steps_per_version: int
+    budget: int
+
+    def steps(self) -> tuple[int, ...]:
+        """The evaluated steps of stage one: every ``steps_per_version``, and the budget itself (the run
+        loop evaluates the last weights of a stage)."""
+        regular = range(self.steps_per_version, self.budget, self.steps_per_version)
+        return (*regular, self.budget)
+
+
+def saturating(step: float, start: float, final: float, plateau_step: float) -> float:
+    """A rise from ``start`` that is within ``PLATEAU_TOLERANCE`` of ``final`` at ``plateau_step``."""
+    gap = final - start
+    if gap <= PLATEAU_TOLERANCE or plateau_step <= 0:
+        return final
+    scale = plateau_step / math.log(gap / PLATEAU_TOLERANCE)
+    return final - gap * math.exp(-step / scale)
+
+
+def draw_curve(family: str, cadence: Cadence, rng: random.Random) -> Curve:
+    steps = cadence.steps()
+    budget = cadence.budget
+    if family == "flat":
+        level = rng.uniform(0.2, 0.95)
+        return Curve(family, steps, tuple(level for _ in steps), steps[0])
+    if family == "rising":
+        start = rng.uniform(0.05, 0.4)
+        rise = rng.uniform(0.3, 0.55)
+        return Curve(family, steps, tuple(start + rise * step / budget for step in steps), None)
+    start, final = rng.uniform(0.0, 0.3), rng.uniform(0.5, 0.95)
+    if family == "plateau":
+        plateau_step = rng.uniform(0.1, 0.6) * budget
+        rates = tuple(saturating(step, start, final, plateau_step) for step in steps)
+        return Curve(family, steps, rates, round(plateau_step))
+    if family == "peak":
+        peak_step = rng.uniform(0.2, 0.6) * budget
+        decline = rng.uniform(0.15, 0.5)  # success lost over one budget's worth of steps past the peak
+        top = saturating(peak_step, start, final, peak_step)
+        rates = tuple(saturating(step, start, final, peak_step) if step <= peak_step
+                      else max(0.0, top - decline * (step - peak_step) / budget) for step in steps)
+        return Curve(family, steps, rates, round(peak_step))
+    raise ValueError(f"unknown curve family {family!r}; families: {', '.join(FAMILIES)}")
+
+
+def draw_successes(curve: Curve, episodes: int, rng: random.Random) -> tuple[int, ...]:
+    return tuple(sum(rng.random() < rate for _ in range(episodes)) for rate in curve.rates)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one rule set decided on one curve."""
+
+    decided: bool
+    """The stage ended by a plateau or drop before its budget."""
+    trigger: Trigger
+    end_step: int
+    delay_versions: int | None
+    delay_steps: int | None
+    regret: float
+
+
+def run_stage_one(config: ControllerConfig, curve: Curve, successes: tuple[int, ...],
+                  episodes: int) -> Outcome:
+    """Feed one curve's draws to a fresh controller until stage one ends; score its decision."""
+    controller = Controller(config, batch_size=64, updates_per_round=100)
+    trigger, end_index = Trigger.NONE, len(curve.steps) - 1
+    for index, (step, count) in enumerate(zip(curve.steps, successes, strict=True)):
+        decision = controller.observe(EvalResult(version=index + 1, step=step, stage=1, successes=count,
+                                                 episodes=episodes))
+        if decision.action != "continue":
+            trigger, end_index = decision.trigger, index
+            break
+    chosen = controller.best.version - 1
+    regret = max(curve.rates) - curve.rates[chosen]
+    decided = trigger in DECIDING_TRIGGERS
+    delay_versions = delay_steps = None
+    if decided and curve.change_step is not None:
+        change_index = next(i for i, step in enumerate(curve.steps) if step >= curve.change_step)
+        delay_versions = end_index - change_index
+        delay_steps = curve.steps[end_index] - curve.change_step
+    return Outcome(decided, trigger, curve.steps[end_index], delay_versions, delay_steps, regret)
+
+
+@dataclass(frozen=True)
+class FamilySummary:
+    family: str
+    curves: int
+    decided_fraction: float
+    median_delay_versions: float | None
+    median_delay_steps: float | None
+    median_regret: float
+    p90_regret: float
+
+
+def summarise(family: str, outcomes: list[Outcome]) -> FamilySummary:
+    delays = [o for o in outcomes if o.delay_versions is not None]
+    regrets = sorted(o.regret for o in outcomes)
+    return FamilySummary(
+        family=family, curves=len(outcomes),
+        decided_fraction=sum(o.decided for o in outcomes) / len(outcomes),
+        median_delay_versions=statistics.median(o.delay_versions for o in delays) if delays else None,
+        median_delay_steps=statistics.median(o.delay_steps for o in delays) if delays else None,
+        median_regret=statistics.median(regrets),
+        p90_regret=regrets[min(len(regrets) - 1, math.ceil(0.9 * len(regrets)) - 1)])
+
+
+def study(rule_sets: dict[str, ControllerConfig], cadence: Cadence, curves_per_family: int,
+          seed: int) -> dict[str, list[FamilySummary]]:
+    """Every rule set on the same curves and draws: per rule set, one summary per family."""
+    rng = random.Random(seed)
+    drawn = [(curve, draw_successes(curve, cadence.episodes, rng))
+             for family in FAMILIES for curve in (draw_curve(family, cadence, rng)
+                                                  for _ in range(curves_per_family))]
+    results = {}
+    for name, config in rule_sets.items():
+        config = dataclasses.replace(config, stage_one_max_steps=cadence.budget, two_stage=True)
+        outcomes = {family: [] for family in FAMILIES}
+        for curve, successes in drawn:
+            outcomes[curve.family].append(run_stage_one(config, curve, successes, cadence.episodes))
+        results[name] = [summarise(family, outcomes[family]) for family in FAMILIES]
+    return results
+
+
+def alternative_rule_sets(config: ControllerConfig) -> dict[str, ControllerConfig]:
+    """The config's own rules and the alternatives the study compares them with."""
+    peak = dataclasses.replace(config, rule="peak")
+    sets = {
+        "this config": config,
+        "peak, patience 3, drop_k 2": dataclasses.replace(peak, patience=3, drop_k=2),
+        "peak, patience 5, drop_k 3": dataclasses.replace(peak, patience=5, drop_k=3),
+    }
+    for window in (4, 5, 6, 8):
+        for trend_z in (1.0, 1.5):
+            for min_slope in (0.02, 0.05, 0.1):
+                sets[f"trend, window {window}, z {trend_z}, min_slope {min_slope}"] = dataclasses.replace(
+                    config, rule="trend", window=window, trend_z=trend_z, min_slope=min_slope)
+    return sets
+
+
+def format_study(results: dict[str, list[FamilySummary]], cadence: Cadence) -> str:
+    """Markdown: one row per rule set, the targets' columns first."""
+    def cell(value: float | None, digits: int = 1) -> str:
+        return "n/a" if value is None else f"{value:,.{digits}f}"
+
+    lines = [f"Cadence: {cadence.episodes} episodes per version, a version every "
+             f"{cadence.steps_per_version:,} steps, stage-one budget {cadence.budget:,} steps "
+             f"({len(cadence.steps())} versions).", "",
+             "| rules | plateau: decided | peak: decided | rising: false switches | flat: decided "
+             "| median delay, plateau / peak (versions; steps) | median regret plateau / peak / rising "
+             "| p90 regret plateau / peak |", "|---" * 8 + "|"]
+    for name, summaries in results.items():
+        by = {s.family: s for s in summaries}
+        plateau, peak, flat, rising = by["plateau"], by["peak"], by["flat"], by["rising"]
+        lines.append(
+            f"| {name} | {plateau.decided_fraction:.0%} | {peak.decided_fraction:.0%} "
+            f"| {rising.decided_fraction:.0%} | {flat.decided_fraction:.0%} "
+            f"| {cell(plateau.median_delay_versions)} / {cell(peak.median_delay_versions)}; "
+            f"{cell(plateau.median_delay_steps, 0)} / {cell(peak.median_delay_steps, 0)} "
+            f"| {plateau.median_regret:.3f} / {peak.median_regret:.3f} / {rising.median_regret:.3f} "
+            f"| {plateau.p90_regret:.3f} / {peak.p90_regret:.3f} |")
+    return "\n".join(lines)
+
+
+def replay(run_dir: Path, rule_sets: dict[str, ControllerConfig]) -> list[str]:
+    """What each rule set would have decided on a finished run's own stage-one evaluations."""
+    from evaluator.report import RunRecords
+
+    run = RunRecords.load(run_dir)
+    stage_one = [e for e in run.evaluations if e["stage"] == 1]
+    if not stage_one:
+        raise ConfigError(f"{run_dir}: no stage-one evaluation in its eval.jsonl; nothing to replay")
+    budget = run.config["controller"].get("stage_one_max_steps") or run.config["run"]["max_steps"]
+    curve = ", ".join(f"{e['successes']}/{e['episodes']}@{e['step']:,}" for e in stage_one)
+    lines = [f"{run_dir}: {curve} (stage-one budget {budget:,})"]
+    for name, config in rule_sets.items():
+        controller = Controller(dataclasses.replace(config, stage_one_max_steps=budget), 64, 100)
+        decision = None
+        for evaluation in sorted(stage_one, key=lambda e: e["version"]):
+            decision = controller.observe(EvalResult(version=evaluation["version"], step=evaluation["step"],
+                                                     stage=1, successes=evaluation["successes"],
+                                                     episodes=evaluation["episodes"]))
+            if decision.action != "continue":
+                break
+        lines.append(f"  {name}: {decision.action} ({decision.trigger.value}): {decision.reason}")
+    return lines
+
+
+def cadence_of(config, episodes: int | None, steps_per_version: int | None) -> Cadence:
+    budget = config.controller.stage_one_max_steps or config.run.max_steps
+    every = config.eval.eval_every * config.trainer.updates_per_round
+    return Cadence(episodes=episodes or config.eval.episodes, steps_per_version=steps_per_version or every,
+                   budget=min(budget, config.run.max_steps))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m learner.controller_study",
+                                     description=__doc__.split("\n\n")[0].split(": ", 1)[1],
+                                     epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", action="append", default=[], metavar="FILE.toml",
+                        help="run config whose [controller] rules and evaluation cadence are studied "
+                        "(repeat to layer; default: the quickstart)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config key, as in learner.main")
+    parser.add_argument("--episodes", type=int, help="episodes per version (default: eval.episodes)")
+    parser.add_argument("--steps-per-version", type=int,
+                        help="gradient steps between versions "
+                        "(default: eval.eval_every x trainer.updates_per_round)")
+    parser.add_argument("--curves", type=int, default=200, help="curves per family (default 200)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the curves and draws (default 0)")
+    parser.add_argument("--compare", action="store_true",
+                        help="also run the alternative rule sets (peak rule, trend windows and thresholds)")
+    parser.add_argument("--replay", nargs="+", metavar="RUN_DIR", default=[],
+                        help="instead of simulating, replay these finished runs' stage-one evaluations")
+    parser.add_argument("--json", metavar="OUT", help="also write the summaries as JSON")
+    parser.add_argument("--markdown", metavar="OUT", help="also write the table to this Markdown file")
+    args = parser.parse_args(argv)
+    from learner.config import load_run_config
+
+    config = load_run_config(args.config, args.overrides)
+    for name in ("episodes", "steps_per_version", "curves"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+    own = {"this config": config.controller}
+    rule_sets = alternative_rule_sets(config.controller) if args.compare else own
+    if args.replay:
+        text = "\n".join(line for run_dir in args.replay for line in replay(Path(run_dir), rule_sets)) + "\n"
+        print(text, end="")
+        if args.markdown:
+            write_atomically(args.markdown, text)
+        return 0
+    cadence = cadence_of(config, args.episodes, args.steps_per_version)
+    results = study(rule_sets, cadence, args.curves, args.seed)
+    text = format_study(results, cadence) + "\n"
+    print(text, end="")
+    if args.markdown:
+        write_atomically(args.markdown, text)
+    if args.json:
+        payload = {"cadence": dataclasses.asdict(cadence), "curves_per_family": args.curves,
+                   "seed": args.seed,
+                   "rule_sets": {name: {"config": dataclasses.asdict(rule_sets[name]),
+                                        "families": [dataclasses.asdict(s) for s in summaries]}
+                                 for name, summaries in results.items()}}
+        write_atomically(args.json, json.dumps(payload, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,11 +1,12 @@
 """``python -m evaluator.report RUN_DIR``: a picture and a Markdown summary of one training run.
 
 ``report.png`` is the paper's Fig. 5 for one run: evaluation success against gradient steps with
-95% Wilson bands, the peak, the two-stage switch and the chosen checkpoint marked, and below it the
-training and validation loss. ``report.md`` has the success of the chosen checkpoint in the paper's
-Table I form, every evaluation with its interval (the numbers of ``eval.jsonl``) and the controller's
-decisions. Everything is read from the run directory's files, so a crashed or still running run can
-be reported too.
+95% Wilson bands, the peak, the two-stage switch and the chosen checkpoint marked, the evaluations on
+which the controller switched and stopped labelled with what triggered them (plateau, drop, step
+budget), and below it the training and validation loss. ``report.md`` has the success of the chosen
+checkpoint in the paper's Table I form, every evaluation with its interval (the numbers of
+``eval.jsonl``) and the controller's decisions with their triggers. Everything is read from the run
+directory's files, so a crashed or still running run can be reported too.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ STAGE_COLOURS = {1: "tab:blue", 2: "tab:green"}
 PEAK_LABEL = "peak"
 BEST_LABEL = "chosen checkpoint"
 SWITCH_LABEL = "stage switch"
+DECISION_LABEL = "decided"
+TRIGGER_WORDS = {"plateau": "plateau", "drop_past_peak": "drop past the peak", "step_budget": "step budget",
+                 "forced": "forced", "none": "no trigger recorded"}
 
 
 @dataclass
@@ -83,6 +87,18 @@ class RunRecords:
         return next((record for record in self.decisions
                      if record["decision"]["action"] == "switch_to_stage_two"), None)
 
+    def stop_decision(self) -> dict[str, Any] | None:
+        """The decision that stopped the run (later results of a stopped run repeat "stop")."""
+        return next((record for record in self.decisions if record["decision"]["action"] == "stop"), None)
+
+
+def trigger_of(record: dict[str, Any] | None) -> str | None:
+    """What triggered a decision, in words; decision logs from before triggers were recorded say so."""
+    if record is None:
+        return None
+    trigger = record["decision"].get("trigger", "none")
+    return TRIGGER_WORDS.get(trigger, trigger)
+
 
 def distinct_names(run_dirs: list[Path]) -> list[str]:
     """Each run's directory name, or the path as given where two names are alike (one run name in two
@@ -107,8 +123,8 @@ def build_figure(run: RunRecords):
         label = f"{SWITCH_LABEL}: stage two from step {switch_step}"
         decision = run.switch_decision()
         if decision is not None:
-            label += (f" (decided on v{decision['result']['version']} at step {decision['result']['step']}, "
-                      f"reloaded v{decision['decision']['reload_version']})")
+            label += (f" (decided on v{decision['result']['version']} at step {decision['result']['step']} "
+                      f"by {trigger_of(decision)}, reloaded v{decision['decision']['reload_version']})")
         for axes in (success_axes, loss_axes):
             axes.axvline(switch_step, color="tab:orange", linestyle="--", linewidth=1.5, label=label)
     for axes in (success_axes, loss_axes):
@@ -142,6 +158,22 @@ def draw_success(axes, run: RunRecords) -> None:
     axes.plot([best["step"]], [best["success_rate"]], linestyle="none", marker="*", markersize=16,
               color="gold", markeredgecolor="black",
               label=f"{BEST_LABEL}: v{best['version']}, step {best['step']}, {best['success_rate']:.2f}")
+    draw_decisions(axes, run)
+
+
+def draw_decisions(axes, run: RunRecords) -> None:
+    """A square on the evaluation each stage-ending decision was made on, labelled with its trigger."""
+    for action, record in (("switch", run.switch_decision()), ("stop", run.stop_decision())):
+        if record is None:
+            continue
+        result = record["result"]
+        rate = result["successes"] / result["episodes"]
+        text = f"{action}: {trigger_of(record)}"
+        axes.plot([result["step"]], [rate], linestyle="none", marker="s", markersize=11,
+                  markerfacecolor="none", markeredgecolor="black", markeredgewidth=1.5,
+                  label=f"{DECISION_LABEL} {text} (v{result['version']}, step {result['step']})")
+        axes.annotate(text, (result["step"], rate), textcoords="offset points", xytext=(0, -18),
+                      ha="center", fontsize=8)
 
 
 def draw_losses(axes, run: RunRecords) -> None:
@@ -181,12 +213,14 @@ def evaluations_table(run: RunRecords) -> str:
 
 
 def decisions_table(run: RunRecords) -> str:
-    lines = ["| version | step | stage | successes | action | reason |", "|---|---|---|---|---|---|"]
+    lines = ["| version | step | stage | successes | action | trigger | reason |", "|---" * 7 + "|"]
     for record in run.decisions:
         result, decision = record["result"], record["decision"]
         reason = decision["reason"].replace("|", "\\|")
+        trigger = trigger_of(record) if decision["action"] != "continue" else ""
         lines.append(f"| {result['version']} | {result['step']} | {result['stage']} | "
-                     f"{result['successes']}/{result['episodes']} | {decision['action']} | {reason} |")
+                     f"{result['successes']}/{result['episodes']} | {decision['action']} | {trigger} "
+                     f"| {reason} |")
     return "\n".join(lines)
 
 
@@ -194,11 +228,14 @@ def markdown(run: RunRecords, picture_name: str) -> str:
     summary = run.summary or {}
     best, peak = run.best(), run.peak()
     switch = run.stage_two_start()
+    switch_trigger, stop_trigger = trigger_of(run.switch_decision()), trigger_of(run.stop_decision())
     facts = [f"- task: {run.task}; method: {run.method}",
              f"- gradient steps: {summary.get('steps', run.rounds[-1]['step'] if run.rounds else 0)}; "
              f"final stage: {summary.get('final_stage', run.rounds[-1]['stage'] if run.rounds else 1)}",
              f"- evaluations: {len(run.evaluations)}; stage switch: "
-             + (f"at step {switch}" if switch is not None else "none")]
+             + (f"at step {switch}" if switch is not None else "none")
+             + (f" (by {switch_trigger})" if switch_trigger else "")
+             + f"; stop: {f'by {stop_trigger}' if stop_trigger else 'not by the controller'}"]
     if peak is not None:
         facts.append(f"- peak: {peak['success_rate']:.3f} at step {peak['step']} (v{peak['version']}); "
                      f"chosen checkpoint: v{best['version']} at step {best['step']}"

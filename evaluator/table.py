@@ -4,8 +4,9 @@ Each RUN_DIR is a finished ``python -m learner.main`` run whose chosen checkpoin
 with ``python -m evaluator.main --checkpoint RUN_DIR/best.pt --json RUN_DIR/eval_best.json``. Runs are
 grouped by method (backbone and two-stage flag, named after the paper's ablation) and task. The first
 table gives success mean ± std over each group's training seeds; the second one row per run: its
-success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch, the last
-validation loss and the wall times. With more than one method, a third table compares each method with
+success with the 95% Wilson interval, the checkpoint the controller chose, the stage switch and the
+stop with what triggered each (plateau, drop past the peak, step budget), the last validation loss and
+the wall times. With more than one method, a third table compares each method with
 the first (I: PointNet where present) over the training seeds both ran. Nothing is re-evaluated, so
 the tables are exactly the numbers the runs wrote.
 
@@ -27,7 +28,7 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from common.run_files import RunFiles
-from evaluator.report import RunRecords, distinct_names
+from evaluator.report import RunRecords, distinct_names, trigger_of
 from evaluator.stats import (
     difference_interval,
     format_mean_std,
@@ -59,6 +60,9 @@ class SeedRun:
     chosen: dict
     steps: int
     switch_step: int | None
+    switch_trigger: str | None
+    stop: str
+    """What ended the run: the controller's trigger, else the run's step ceiling or a signal."""
     training_seconds: float
     wall_seconds: float
     last_validation_loss: float | None
@@ -89,12 +93,17 @@ def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> Se
         raise ConfigError(f"{eval_path} holds no evaluation; rerun python -m evaluator.main")
     switch = summary.get("stage_switch") or {}
     losses = [record["validation_loss"] for record in run.rounds if record.get("validation_loss") is not None]
+    stop = trigger_of(run.stop_decision())
+    if stop is None:
+        signal_name = summary.get("stopped_by_signal")
+        stop = f"signal {signal_name}" if signal_name else "run.max_steps"
     return SeedRun(run_dir=run_dir, task=run.task, method=method_name(run.config),
                    seed=int(run.config["run"]["seed"]),
                    successes=sum(record["successes"] for record in evaluations),
                    episodes=sum(record["episodes"] for record in evaluations),
                    chosen=summary.get("best") or {}, steps=int(summary["steps"]),
-                   switch_step=switch.get("at_step"), training_seconds=float(summary["training_seconds"]),
+                   switch_step=switch.get("at_step"), switch_trigger=trigger_of(run.switch_decision()),
+                   stop=stop, training_seconds=float(summary["training_seconds"]),
                    wall_seconds=float(summary["wall_seconds"]),
                    last_validation_loss=losses[-1] if losses else None,
                    episode_successes={int(episode["seed"]): bool(episode["success"])
@@ -134,25 +143,27 @@ def describe_checkpoint(chosen: dict) -> str:
 def runs_table(runs: list[SeedRun]) -> str:
     """One row per run, then the mean over seeds for each method and task."""
     lines = ["| method | task | training seed | success (95% CI) | chosen checkpoint | steps | stage switch "
-             "| last validation loss | training / whole run |", "|---" * 9 + "|"]
+             "| stop | last validation loss | training / whole run |", "|---" * 10 + "|"]
     for method, per_task in group_runs(runs).items():
         for task, seeds in per_task.items():
             for run in seeds:
                 low, high = wilson_interval(run.successes, run.episodes)
                 switch = "none" if run.switch_step is None else f"step {run.switch_step:,}"
+                if run.switch_trigger is not None:
+                    switch += f" ({run.switch_trigger})"
                 success = f"{run.successes}/{run.episodes} = {run.success_rate:.2f} ({low:.2f}–{high:.2f})"
                 checkpoint = describe_checkpoint(run.chosen)
                 loss = "n/a" if run.last_validation_loss is None else f"{run.last_validation_loss:.4f}"
                 times = f"{run.training_seconds:,.0f} s / {run.wall_seconds:,.0f} s"
                 lines.append(f"| {method} | {task} | {run.seed} | {success} | {checkpoint} | {run.steps:,} "
-                             f"| {switch} | {loss} | {times} |")
+                             f"| {switch} | {run.stop} | {loss} | {times} |")
             rates = [run.success_rate for run in seeds]
             training = format_mean_std([run.training_seconds for run in seeds], digits=0)
             wall = format_mean_std([run.wall_seconds for run in seeds], digits=0)
             known = [run.last_validation_loss for run in seeds if run.last_validation_loss is not None]
             loss = format_mean_std(known, digits=4) if known else "n/a"
             lines.append(f"| **{method}** | {task} | mean of {len(seeds)} | **{format_mean_std(rates)}** "
-                         f"| | | | {loss} | {training} s / {wall} s |")
+                         f"| | | | | {loss} | {training} s / {wall} s |")
     return "\n".join(lines)
 
 

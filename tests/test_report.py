@@ -65,7 +65,8 @@ def run_dir(tmp_path) -> Path:
                                                                    "episodes")},
                           "decision": {"action": action, "reason": f"because | of v{record['version']}",
                                        "reload_version": RELOAD_VERSION if action != "continue" else None}})
-    decisions[-1]["decision"]["action"] = "stop"
+    decisions[SWITCH_VERSION - 1]["decision"]["trigger"] = "plateau"
+    decisions[-1]["decision"] |= {"action": "stop", "trigger": "step_budget"}
     write_jsonl(RunFiles(directory).controller_log, decisions)
     best = {key: evaluations[BEST_VERSION - 1][key] for key in ("version", "step", "stage", "successes",
                                                                  "episodes")}
@@ -99,6 +100,12 @@ def test_picture_marks_peak_switch_and_chosen_checkpoint(run_dir):
         assert len(switch) == 1 and list(switch[0].get_xdata()) == [STAGE_TWO_START, STAGE_TWO_START]
         assert f"decided on v{SWITCH_VERSION}" in switch[0].get_label()
         assert f"reloaded v{RELOAD_VERSION}" in switch[0].get_label()
+        assert "by plateau" in switch[0].get_label()
+    decided = {label: line for label, line in lines.items() if label.startswith(report.DECISION_LABEL)}
+    switch_step, stop_step = SUCCESSES[SWITCH_VERSION - 1][1], SUCCESSES[-1][1]
+    assert sorted(decided) == [f"decided stop: step budget (v{len(SUCCESSES)}, step {stop_step})",
+                               f"decided switch: plateau (v{SWITCH_VERSION}, step {switch_step})"]
+    assert "switch: plateau" in [text.get_text() for text in success_axes.texts]
 
     stage_lines = [line for label, line in lines.items() if label.endswith("success rate")]
     assert [list(line.get_ydata()) for line in stage_lines] == [[0.2, 0.5, 0.7, 0.6, 0.4], [0.6, 0.8, 0.7]]
@@ -147,8 +154,9 @@ def test_report_files_have_the_expected_size_and_eval_numbers(run_dir, tmp_path)
     decisions = markdown_rows(text, "| version | step | stage | successes | action |")
     assert [row[4] for row in decisions] == ["continue"] * 4 + ["switch_to_stage_two", "continue", "continue",
                                                                  "stop"]
-    assert decisions[0][5] == "because \\| of v1"
-    assert f"stage switch: at step {STAGE_TWO_START}" in text
+    assert decisions[0][5:] == ["", "because \\| of v1"]
+    assert (decisions[SWITCH_VERSION - 1][5], decisions[-1][5]) == ("plateau", "step budget")
+    assert f"stage switch: at step {STAGE_TWO_START} (by plateau); stop: by step budget" in text
 
 
 def test_unfinished_run_is_reported_from_its_logs(run_dir, tmp_path):

@@ -55,10 +55,24 @@ def test_mean_and_std_over_training_seeds_per_method(tmp_path):
     gp2e_rows = [row for row in rows if row.startswith("| IV")]
     assert [row.split(" | ")[2] for row in gp2e_rows] == ["0", "1", "2"]
     assert "5/50 = 0.10 (0.04–0.21)" in gp2e_rows[0]
-    assert "v2, step 1,400, stage 1 | 2,030 | step 1,400 | 0.0100 | 300 s / 600 s" in gp2e_rows[0]
+    assert ("v2, step 1,400, stage 1 | 2,030 | step 1,400 | run.max_steps | 0.0100 | 300 s / 600 s"
+            in gp2e_rows[0])
     assert "| none |" in rows[0]
     assert "**0.10 ± 0.10**" in rows[-1] and "mean of 3" in rows[-1]
     assert "| 0.0110 ± 0.0010 | 301 ± 1 s / 610 ± 10 s |" in rows[-1]
+
+
+def test_each_run_shows_what_triggered_its_switch_and_its_stop(tmp_path):
+    run_dir = write_run(tmp_path, "gp2e", True, 0, [40])
+    decisions = [("continue", "none"), ("switch_to_stage_two", "plateau"), ("continue", "none"),
+                 ("stop", "drop_past_peak"), ("stop", "none")]
+    records = [{"result": {"version": version, "step": 700 * version, "stage": 1 if version < 3 else 2,
+                           "successes": 5, "episodes": 10},
+                "decision": {"action": action, "reason": "...", "trigger": trigger}}
+               for version, (action, trigger) in enumerate(decisions, start=1)]
+    (RunFiles(run_dir).controller_log).write_text("".join(json.dumps(record) + "\n" for record in records))
+    row = table.runs_table([table.load_seed_run(run_dir)]).splitlines()[2]
+    assert "| step 1,400 (plateau) | drop past the peak |" in row
 
 
 def test_several_seed_lists_of_one_checkpoint_are_pooled(tmp_path):

@@ -30,6 +30,10 @@ class RunSection:
     max_steps: int = 3000
     torch_threads: int = 0
     max_pending_evals: int = 2
+    # false: a version due while max_pending_evals wait is skipped (and counted); true: training pauses
+    # until the evaluator has room, so every eval.eval_every rounds is evaluated and the controller sees
+    # the cadence its rule was chosen for (slower where actors and learner share a few cores).
+    wait_for_evaluator: bool = False
 
     def __post_init__(self):
         if self.device not in ("auto", "cpu", "cuda"):

@@ -211,11 +211,16 @@ class Run:
                             version, len(kept))
 
     def submit_evaluation(self, force: bool = False) -> None:
-        """Hand the current weights to the evaluator; skipped (and counted) while it is backed up."""
+        """Hand the current weights to the evaluator; while it is backed up, skip the version (and count
+        it) or, with ``run.wait_for_evaluator``, wait for room first."""
         if not force and self.evaluator.outstanding() >= self.config.run.max_pending_evals:
-            self.state.skipped_evals += 1
-            logger.info("evaluator busy (%d pending): skipping this version", self.evaluator.outstanding())
-            return
+            if not self.config.run.wait_for_evaluator:
+                self.state.skipped_evals += 1
+                logger.info("evaluator busy (%d pending): skipping this version",
+                            self.evaluator.outstanding())
+                return
+            if not self.wait_for_evaluator_room():
+                return
         self.state.version += 1
         weights = WeightsVersion(self.state.version, self.trainer.step, self.trainer.stage)
         self.trainer.save(self.files.version(weights.version))
@@ -228,6 +233,19 @@ class Run:
         from common import metrics
 
         metrics.WEIGHTS_VERSION.set(weights.version)
+
+    def wait_for_evaluator_room(self) -> bool:
+        """Observe finished evaluations until fewer than ``run.max_pending_evals`` wait. False when a
+        decision made meanwhile switched or stopped the run, or a signal came: then the weights in hand
+        are no longer the next version of the stage."""
+        stage, waited = self.trainer.stage, time.perf_counter()
+        while self.evaluator.outstanding() >= self.config.run.max_pending_evals:
+            time.sleep(0.5)
+            self.observe_finished()
+            if self.controller.stopped or self.trainer.stage != stage or self.stop_signal is not None:
+                break
+        self._count_eval_wait(time.perf_counter() - waited)
+        return not self.controller.stopped and self.trainer.stage == stage and self.stop_signal is None
 
     def _count_eval_wait(self, seconds: float) -> None:
         from common import metrics

@@ -153,6 +153,59 @@ def test_a_backed_up_evaluator_skips_versions_and_counts_them(tmp_path):
     assert [v.version for v in evaluator.submitted] == [1, 2]
 
 
+class ReleasingEvaluator(ScriptedEvaluator):
+    """Holds every version until the learner has polled it ``polls`` times: a slow evaluator."""
+
+    def __init__(self, files: RunFiles, polls: int = 3, **options):
+        super().__init__(files, hold=True, **options)
+        self.polls_left, self.polls = {}, polls
+
+    def submit(self, version: WeightsVersion, weights, finished=None) -> None:
+        super().submit(version, weights, finished)
+        self.polls_left[version.version] = self.polls
+
+    def poll(self) -> list[Evaluation]:
+        for version in list(self.pending):
+            self.polls_left[version] -= 1
+            if self.polls_left[version] <= 0 and version not in self.ready:
+                self.ready.append(version)
+        return super().poll()
+
+
+def test_waiting_for_the_evaluator_evaluates_every_version_instead_of_skipping(tmp_path):
+    config = config_with("run.max_pending_evals=1", "run.wait_for_evaluator=true", "run.max_steps=8")
+    made = {}
+
+    def factory(_config, files, _spec):
+        made["evaluator"] = ReleasingEvaluator(files)
+        return made["evaluator"]
+
+    run = Run(config, tmp_path / "run", resume=False, source=synthetic_source(), evaluator_factory=factory)
+    run.train()
+    summary = run.finish()
+    run.close()
+    assert [(v.version, v.step) for v in made["evaluator"].submitted] == [(1, 2), (2, 4), (3, 6), (4, 8)]
+    assert observed(run) == [1, 2, 3, 4] and summary["skipped_evaluations"] == 0
+    assert summary["eval_handoff_seconds"] > 0.0
+
+
+def test_a_switch_decided_while_waiting_drops_the_stage_one_version_in_hand(tmp_path):
+    config = config_with("run.max_pending_evals=1", "run.wait_for_evaluator=true", "run.max_steps=10",
+                         "controller.force_switch_at_eval=1", "controller.stage_two_max_steps=100")
+    made = {}
+
+    def factory(_config, files, _spec):
+        made["evaluator"] = ReleasingEvaluator(files)
+        return made["evaluator"]
+
+    run = Run(config, tmp_path / "run", resume=False, source=synthetic_source(), evaluator_factory=factory)
+    run.train()
+    run.close()
+    submitted = [(v.version, v.stage) for v in made["evaluator"].submitted]
+    assert submitted[:2] == [(1, 1), (2, 2)]  # the weights trained while v1 was evaluated were not sent
+    assert run.state.skipped_evals == 0
+
+
 def test_the_run_trains_to_its_step_budget_and_waits_for_the_last_evaluation(tmp_path):
     run, evaluator = start(tmp_path, config_with("run.max_steps=6", "eval.eval_every=2"))
     run.train()

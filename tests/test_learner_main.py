@@ -76,6 +76,19 @@ def test_demo_seeds_overlapping_the_evaluation_seeds_are_refused_before_anything
     assert not (tmp_path / "runs").exists() and not (tmp_path / "demos").exists()
 
 
+def test_a_cadence_that_cannot_decide_is_warned_about_naming_the_keys(tmp_path):
+    """The warning comes before anything starts; here the missing demos then refuse the run."""
+    result = learner("--set", "eval.eval_every=100", "--set", "data.generate_episodes=0",
+                     "--set", f"data.shards={tmp_path / 'shards'}",
+                     "--set", f"data.demos={tmp_path / 'd.h5'}", "--run-dir", str(tmp_path / "run"))
+    assert result.returncode == 2 and not (tmp_path / "run").exists()
+    warnings = [line for line in result.stderr.splitlines() if line.startswith("[learner] warning: ")]
+    assert len(warnings) == 2
+    assert "no plateau or drop can end stage 1 before its budget" in warnings[0]
+    assert "eval.eval_every 100" in warnings[0] and "controller.stage_one_max_steps = 2,000" in warnings[0]
+    assert "controller.stage_two_max_steps = 1,000" in warnings[1]
+
+
 def test_help_explains_every_config_key():
     result = learner("--help", timeout=120)
     assert result.returncode == 0

@@ -19,6 +19,7 @@ the seeds on which exactly one of the two succeeded.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass
@@ -54,6 +55,7 @@ class SeedRun:
     run_dir: Path
     task: str
     method: str
+    rule: str
     seed: int
     successes: int
     episodes: int
@@ -78,6 +80,21 @@ def method_name(config: dict) -> str:
     return METHOD_NAMES.get((backbone, bool(config["controller"]["two_stage"])), backbone)
 
 
+def controller_rule(config: dict) -> str:
+    """The controller's plateau rule; runs from before the trend rule used the peak rule."""
+    return config["controller"].get("rule", "peak")
+
+
+def name_by_rule_where_it_differs(runs: list[SeedRun]) -> list[SeedRun]:
+    """A method whose runs used different controller rules becomes one method per rule, named so, for a
+    table that compares the rules (the earlier runs keep their plain name otherwise)."""
+    rules: dict[str, set[str]] = {}
+    for run in runs:
+        rules.setdefault(run.method, set()).add(run.rule)
+    return [dataclasses.replace(run, method=f"{run.method}, {run.rule} rule") if len(rules[run.method]) > 1
+            else run for run in runs]
+
+
 def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> SeedRun:
     run = RunRecords.load(run_dir)
     run_dir, summary = run.run_dir, run.summary
@@ -98,7 +115,7 @@ def load_seed_run(run_dir: str | Path, eval_file: str = DEFAULT_EVAL_FILE) -> Se
         signal_name = summary.get("stopped_by_signal")
         stop = f"signal {signal_name}" if signal_name else "run.max_steps"
     return SeedRun(run_dir=run_dir, task=run.task, method=method_name(run.config),
-                   seed=int(run.config["run"]["seed"]),
+                   rule=controller_rule(run.config), seed=int(run.config["run"]["seed"]),
                    successes=sum(record["successes"] for record in evaluations),
                    episodes=sum(record["episodes"] for record in evaluations),
                    chosen=summary.get("best") or {}, steps=int(summary["steps"]),
@@ -179,8 +196,9 @@ def same_episode_seeds(run: SeedRun, reference: SeedRun) -> bool:
     return bool(run.episode_successes) and run.episode_successes.keys() == reference.episode_successes.keys()
 
 
-def comparison_table(runs: list[SeedRun]) -> str:
-    """Each method against the first, per task, over the training seeds both ran ("" for one method).
+def comparison_table(runs: list[SeedRun], against: str | None = None) -> str:
+    """Each method against the first (or ``against``), per task, over the training seeds both ran ("" for
+    one method).
 
     The difference of success is pooled over those seeds' episodes, with Newcombe's 95% interval (which
     treats the two as independent, so it is wider than the pairing warrants). Where each seed's two runs
@@ -191,12 +209,15 @@ def comparison_table(runs: list[SeedRun]) -> str:
     """
     groups = group_runs(runs)
     methods = list(groups)
+    if against is not None and against not in groups:
+        raise ConfigError(f"--against {against!r} names no method of these runs; methods: "
+                          f"{', '.join(methods)}")
     if len(methods) < 2:
         return ""
-    reference_method = methods[0]
+    reference_method = against or methods[0]
     lines = [f"| method | against | task | training seeds | difference (95% CI) | paired p (McNemar) "
              f"| both / only the method / only {reference_method} | per training seed |", "|---" * 8 + "|"]
-    for method in methods[1:]:
+    for method in (method for method in methods if method != reference_method):
         for task, seeds in groups[method].items():
             references = {run.seed: run for run in groups[reference_method].get(task, [])}
             pairs = [(run, references[run.seed]) for run in seeds if run.seed in references]
@@ -251,14 +272,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="the evaluator.main --json file inside each run directory "
                         f"(default {DEFAULT_EVAL_FILE})")
     parser.add_argument("--markdown", metavar="OUT", help="also write the tables to this Markdown file")
+    parser.add_argument("--against", metavar="METHOD",
+                        help="compare every method with this one (a name from the first table) instead of "
+                        "with the first")
     parser.add_argument("--ablation", action="store_true",
                         help="one row per run against the first RUN_DIR (an ablation from one reference)")
     args = parser.parse_args(argv)
-    runs = [load_seed_run(run_dir, args.eval_file) for run_dir in args.run_dirs]
+    runs = name_by_rule_where_it_differs([load_seed_run(run_dir, args.eval_file)
+                                          for run_dir in args.run_dirs])
     if args.ablation:
         text = ablation_table(runs) + "\n"
     else:
-        tables = [success_table(runs), runs_table(runs), comparison_table(runs)]
+        tables = [success_table(runs), runs_table(runs), comparison_table(runs, args.against)]
         text = "\n\n".join(table for table in tables if table) + "\n"
     print(text, end="")
     if args.markdown:

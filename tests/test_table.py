@@ -151,5 +151,29 @@ def test_methods_compared_over_the_training_seeds_both_ran(tmp_path):
     assert table.comparison_table(runs[:2]) == ""
 
 
+def test_runs_of_one_method_under_two_controller_rules_are_two_methods(tmp_path, capsys):
+    """The committed canary runs predate the trend rule (their configs name no rule: the peak rule)."""
+    outcomes = {"peak": [True] * 7 + [False] * 3, "trend": [True] * 9 + [False]}
+    for rule, successes in outcomes.items():
+        for seed in (0, 1):
+            run_dir = write_run(tmp_path / rule, "gp2e", True, seed, [sum(successes)], episodes=10)
+            config = json.loads(RunFiles(run_dir).config.read_text())
+            if rule == "trend":
+                config["controller"]["rule"] = "trend"
+            RunFiles(run_dir).config.write_text(json.dumps(config))
+            records = [{"version": 1, "successes": sum(successes), "episodes": 10,
+                        "results": [{"seed": 200_000 + i, "success": ok} for i, ok in enumerate(successes)]}]
+            (run_dir / table.DEFAULT_EVAL_FILE).write_text(json.dumps(records))
+    run_dirs = [str(path) for path in sorted(tmp_path.glob("*/*seed*"))]
+    assert table.main([*run_dirs, "--against", "IV: GP2E + two-stage, peak rule"]) == 0
+    text = capsys.readouterr().out
+    assert "| IV: GP2E + two-stage, peak rule | 0.70 ± 0.00 |" in text
+    row = next(line for line in text.splitlines()
+               if line.startswith("| IV: GP2E + two-stage, trend rule | IV"))
+    assert "| 2 | +0.20 (" in row and "| 0.12 | 14 / 4 / 0 |" in row  # McNemar: 2 x 0.5^4
+    with pytest.raises(ConfigError, match="--against 'V' names no method"):
+        table.main([*run_dirs, "--against", "V"])
+
+
 def test_a_tiny_p_value_is_not_printed_as_zero():
     assert format_p_value(0.0046) == "4.6e-03" and format_p_value(0.25) == "0.25"

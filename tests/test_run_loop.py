@@ -172,8 +172,7 @@ class ReleasingEvaluator(ScriptedEvaluator):
         return super().poll()
 
 
-def test_waiting_for_the_evaluator_evaluates_every_version_instead_of_skipping(tmp_path):
-    config = config_with("run.max_pending_evals=1", "run.wait_for_evaluator=true", "run.max_steps=8")
+def train_with_a_slow_evaluator(tmp_path, config) -> tuple[Run, ReleasingEvaluator, dict]:
     made = {}
 
     def factory(_config, files, _spec):
@@ -184,7 +183,13 @@ def test_waiting_for_the_evaluator_evaluates_every_version_instead_of_skipping(t
     run.train()
     summary = run.finish()
     run.close()
-    assert [(v.version, v.step) for v in made["evaluator"].submitted] == [(1, 2), (2, 4), (3, 6), (4, 8)]
+    return run, made["evaluator"], summary
+
+
+def test_waiting_for_the_evaluator_evaluates_every_version_instead_of_skipping(tmp_path):
+    config = config_with("run.max_pending_evals=1", "run.wait_for_evaluator=true", "run.max_steps=8")
+    run, evaluator, summary = train_with_a_slow_evaluator(tmp_path, config)
+    assert [(v.version, v.step) for v in evaluator.submitted] == [(1, 2), (2, 4), (3, 6), (4, 8)]
     assert observed(run) == [1, 2, 3, 4] and summary["skipped_evaluations"] == 0
     assert summary["eval_handoff_seconds"] > 0.0
 
@@ -192,16 +197,8 @@ def test_waiting_for_the_evaluator_evaluates_every_version_instead_of_skipping(t
 def test_a_switch_decided_while_waiting_drops_the_stage_one_version_in_hand(tmp_path):
     config = config_with("run.max_pending_evals=1", "run.wait_for_evaluator=true", "run.max_steps=10",
                          "controller.force_switch_at_eval=1", "controller.stage_two_max_steps=100")
-    made = {}
-
-    def factory(_config, files, _spec):
-        made["evaluator"] = ReleasingEvaluator(files)
-        return made["evaluator"]
-
-    run = Run(config, tmp_path / "run", resume=False, source=synthetic_source(), evaluator_factory=factory)
-    run.train()
-    run.close()
-    submitted = [(v.version, v.stage) for v in made["evaluator"].submitted]
+    run, evaluator, _ = train_with_a_slow_evaluator(tmp_path, config)
+    submitted = [(v.version, v.stage) for v in evaluator.submitted]
     assert submitted[:2] == [(1, 1), (2, 2)]  # the weights trained while v1 was evaluated were not sent
     assert run.state.skipped_evals == 0
 

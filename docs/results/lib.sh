@@ -43,3 +43,13 @@ keep_records() {
 recorded() {
   [ -f "$(records_of "$1")/eval_best.json" ]
 }
+
+# canary_v2_data: the canary demos (200, success held 10 steps) and their shards (512 points stored, 50
+# goal points), made once; the issue-11 and issue-44 canary runs train on them.
+canary_v2_data() {
+  [ -f data/canary_v2/demos/trajectory.h5 ] || $PY -m actors.generate --task PickCube-v0 --episodes 200 \
+    --workers 2 --out data/canary_v2/demos --seed 1000 --sim-device cpu
+  [ -f data/canary_v2/shards/manifest.json ] || $PY -m actors.convert --demos data/canary_v2/demos/trajectory.h5 \
+    --out data/canary_v2/shards --workers 2 --task PickCube-v0 --n-points 512 --goal-points 50 --frame ee \
+    --sim-device cpu
+}

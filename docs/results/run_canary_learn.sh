@@ -19,11 +19,7 @@ if [ "$CHUNK" != 1 ]; then
   chunk=(--set "policy.action_chunk=${CHUNK}")
 fi
 
-[ -f data/canary_v2/demos/trajectory.h5 ] || $PY -m actors.generate --task PickCube-v0 --episodes 200 \
-  --workers 2 --out data/canary_v2/demos --seed 1000 --sim-device cpu
-[ -f data/canary_v2/shards/manifest.json ] || $PY -m actors.convert --demos data/canary_v2/demos/trajectory.h5 \
-  --out data/canary_v2/shards --workers 2 --task PickCube-v0 --n-points 512 --goal-points 50 --frame ee \
-  --sim-device cpu
+canary_v2_data
 
 for seed in "${SEEDS[@]}"; do
   for method in "${METHODS[@]}"; do

@@ -18,9 +18,13 @@ Trend rule, per stage:
   gradient step, each evaluation weighted by its episodes, and its slope's standard error from the
   window's pooled rate (Agresti-Caffo adjusted, so 0/n and n/n do not collapse it). Pooling the window's
   episodes is what makes a slow change visible that no single pair of estimates shows.
-* Upper bound of the slope = slope + ``trend_z`` standard errors, in success per 1,000 steps.
+* The window's rise is the slope times the window's span in steps; its upper bound uses the slope plus
+  ``trend_z`` standard errors. A threshold on the rise over the window, not on the slope per step,
+  carries over between budgets: a run evaluated at the same number of versions per stage, ten times
+  longer, has the same window in versions and the same ``min_rise``.
 * Drop past the peak: the upper bound is below zero (the curve is falling).
-* Plateau: the upper bound is below ``min_slope`` (the curve is no longer rising by that much).
+* Plateau: the upper bound of the rise is below ``min_rise`` (the curve no longer rises by that much
+  across the window).
 * The same ``min_evals`` and ``min_peak_success`` gates as below.
 
 Peak rule (``rule = "peak"``), per stage:
@@ -88,8 +92,8 @@ class ControllerConfig:
     "peak" (each evaluation against the stage's peak: ``margin``, ``patience``, ``drop_k``, ``noise_z``)."""
     window: int = 8
     """Trend rule: the last evaluations of the stage whose pooled slope is judged."""
-    min_slope: float = 0.05
-    """Trend rule: a stage whose slope's upper bound is below this (success per 1,000 steps) has plateaued."""
+    min_rise: float = 0.14
+    """Trend rule: a stage whose rise across the window (its upper bound) is below this has plateaued."""
     trend_z: float = 1.0
     """Trend rule: the slope's upper bound is the slope plus this many standard errors."""
     margin: float = 0.02
@@ -124,8 +128,8 @@ class ControllerConfig:
             raise ValueError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
         if self.window < 2:
             raise ValueError(f"window must be at least 2 (a slope needs two evaluations), got {self.window}")
-        if not math.isfinite(self.min_slope) or not math.isfinite(self.trend_z) or self.trend_z < 0.0:
-            raise ValueError(f"min_slope must be finite and trend_z finite and >= 0, got {self.min_slope}, "
+        if not math.isfinite(self.min_rise) or not math.isfinite(self.trend_z) or self.trend_z < 0.0:
+            raise ValueError(f"min_rise must be finite and trend_z finite and >= 0, got {self.min_rise}, "
                              f"{self.trend_z}")
         at_least_one = {"patience": self.patience, "drop_k": self.drop_k, "min_evals": self.min_evals}
         for name, value in at_least_one.items():
@@ -348,8 +352,10 @@ class Controller:
             self._evals_since_peak += 1
         trend = self._window_trend()
         if trend is not None:
+            rise, rise_upper = self._window_rise(trend)
             numbers |= {"slope": trend.slope, "slope_standard_error": trend.standard_error,
-                        "slope_upper": trend.upper, "window_versions": [r.version for r in self._window()]}
+                        "slope_upper": trend.upper, "rise": rise, "rise_upper": rise_upper,
+                        "window_versions": [r.version for r in self._window()]}
         progress = (self._describe_progress(result, previous_peak, numbers) if config.rule == "peak"
                     else self._describe_trend(result, trend))
         self._update_best(result)
@@ -408,15 +414,28 @@ class Controller:
             return None
         return success_trend([(r.step, r.successes, r.episodes) for r in self._window()], self.config.trend_z)
 
+    def _window_rise(self, trend: Trend) -> tuple[float, float]:
+        """The window's rise and its upper bound: the slope (per 1,000 steps) times the window's span."""
+        window = self._window()
+        span = (window[-1].step - window[0].step) / 1000.0
+        if span == 0.0:
+            return 0.0, math.inf
+        return trend.slope * span, trend.upper * span
+
+    def _describe_rise(self, trend: Trend) -> str:
+        window = self._window()
+        rise, upper = self._window_rise(trend)
+        return (f"a rise of {rise:+.3f} over versions {window[0].version}-{window[-1].version} (steps "
+                f"{window[0].step}-{window[-1].step}, {sum(r.episodes for r in window)} episodes), at most "
+                f"{upper:+.3f}")
+
     def _describe_trend(self, result: EvalResult, trend: Trend | None) -> str:
-        """One sentence on the stage's slope, with the bounds it is held against."""
+        """One sentence on the stage's rise across its window, with the bounds it is held against."""
         if trend is None:
             return (f"{result.describe()}: {len(self._stage_results)} of the {self.config.window} "
                     f"evaluations a trend needs")
-        window = self._window()
-        return (f"{result.describe()}: slope {trend.slope:+.3f} per 1,000 steps over versions "
-                f"{window[0].version}-{window[-1].version}, at most {trend.upper:+.3f} "
-                f"(a plateau below {self.config.min_slope:+.3f}, a drop below 0)")
+        return (f"{result.describe()}: {self._describe_rise(trend)} (a plateau below "
+                f"{self.config.min_rise:+.3f}, a drop below 0)")
 
     def _budget_trigger(self, result: EvalResult) -> str | None:
         """Why the current stage's step budget ends it at this result, or None."""
@@ -466,15 +485,13 @@ class Controller:
         trend = self._window_trend()
         if trend is None:
             return None
-        window = self._window()
-        span = (f"over versions {window[0].version}-{window[-1].version} (steps {window[0].step}-"
-                f"{window[-1].step}, {sum(r.episodes for r in window)} episodes)")
-        slope = f"slope {trend.slope:+.3f} per 1,000 steps, at most {trend.upper:+.3f}"
-        if trend.upper < 0.0:
-            return Trigger.DROP_PAST_PEAK, f"drop past the peak: success is falling {span}: {slope} < 0"
-        if trend.upper < self.config.min_slope:
-            return Trigger.PLATEAU, (f"plateau: success no longer rises {span}: {slope} < "
-                                     f"min_slope {self.config.min_slope:+.3f}")
+        _, upper = self._window_rise(trend)
+        if upper < 0.0:
+            return Trigger.DROP_PAST_PEAK, (f"drop past the peak: success is falling, "
+                                            f"{self._describe_rise(trend)} < 0")
+        if upper < self.config.min_rise:
+            return Trigger.PLATEAU, (f"plateau: success no longer rises, {self._describe_rise(trend)} < "
+                                     f"min_rise {self.config.min_rise:.3f}")
         return None
 
     def reopen_if_budget_raised(self) -> str:

@@ -195,9 +195,9 @@ def alternative_rule_sets(config: ControllerConfig) -> dict[str, ControllerConfi
     }
     for window in (4, 5, 6, 8):
         for trend_z in (1.0, 1.5):
-            for min_slope in (0.02, 0.05, 0.1):
-                sets[f"trend, window {window}, z {trend_z}, min_slope {min_slope}"] = dataclasses.replace(
-                    config, rule="trend", window=window, trend_z=trend_z, min_slope=min_slope)
+            for min_rise in (0.05, 0.1, 0.14, 0.2):
+                sets[f"trend, window {window}, z {trend_z}, min_rise {min_rise}"] = dataclasses.replace(
+                    config, rule="trend", window=window, trend_z=trend_z, min_rise=min_rise)
     return sets
 
 

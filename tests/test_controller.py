@@ -563,13 +563,13 @@ def test_a_peak_beyond_reach_is_said_to_be_so():
 
 def trend_driver(log_path=None, **overrides) -> Driver:
     """The trend rule at 100 episodes per version and 500 steps between versions."""
-    return make_driver(log_path=log_path, **{"rule": "trend", "window": 5, "min_slope": 0.05, **overrides})
+    return make_driver(log_path=log_path, **{"rule": "trend", "window": 5, "min_rise": 0.1, **overrides})
 
 
 def test_trend_rule_keeps_a_rising_curve_in_stage_one():
     decisions = trend_driver().feed(10, 20, 30, 40, 50, 60, 70, 80, 90)
     assert set(actions(decisions)) == {"continue"}
-    assert "slope +0.200 per 1,000 steps" in decisions[-1].reason
+    assert "a rise of +0.400 over versions 5-9 (steps 2500-4500, 500 episodes)" in decisions[-1].reason
 
 
 def test_trend_rule_switches_once_the_window_is_flat():
@@ -577,7 +577,9 @@ def test_trend_rule_switches_once_the_window_is_flat():
     switch_at = actions(decisions).index("switch_to_stage_two")
     assert switch_at == 7  # the first window of five that holds only the plateau
     assert decisions[switch_at].trigger is Trigger.PLATEAU
-    assert "plateau: success no longer rises over versions 4-8" in decisions[switch_at].reason
+    reason = decisions[switch_at].reason
+    assert "plateau: success no longer rises, a rise of +0.000 over versions 4-8" in reason
+    assert "< min_rise 0.100" in reason
     assert decisions[switch_at].reload_version == 4  # the first version at the plateau's rate
 
 
@@ -585,7 +587,7 @@ def test_trend_rule_calls_a_falling_window_a_drop():
     decisions = trend_driver().feed(30, 60, 90, 80, 70, 60)
     assert actions(decisions) == ["continue"] * 5 + ["switch_to_stage_two"]
     assert decisions[-1].trigger is Trigger.DROP_PAST_PEAK
-    assert "success is falling over versions 2-6" in decisions[-1].reason
+    assert "success is falling, a rise of -0.080 over versions 2-6" in decisions[-1].reason
     assert decisions[-1].reload_version == 3
 
 

@@ -38,7 +38,7 @@ def test_a_few_hundred_curves_separate_a_sparse_cadence_from_a_dense_one():
     """400 curves per cadence in about a second: with three versions before the budget no rule can decide
     (the canary recipe before issue 44); at the shipped cadence the trend rule catches most plateaus and
     peaks, and switches on fewer rising curves than on plateaus."""
-    rules = {"trend": ControllerConfig(rule="trend", window=8, min_slope=0.05)}
+    rules = {"trend": ControllerConfig(rule="trend", window=8, min_rise=0.14)}
     sparse = study(rules, Cadence(episodes=10, steps_per_version=2000, budget=5600), 100, seed=0)["trend"]
     assert all(summary.decided_fraction == 0.0 for summary in sparse)
     dense = {s.family: s for s in study(rules, Cadence(20, 400, 5600), 100, seed=0)["trend"]}

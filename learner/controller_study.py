@@ -39,6 +39,7 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from common.contracts import EvalResult, Trigger
+from common.progress import CountProgress
 from learner.controller import Controller, ControllerConfig
 
 FAMILIES = ("plateau", "peak", "flat", "rising")
@@ -169,19 +170,25 @@ def summarise(family: str, outcomes: list[Outcome]) -> FamilySummary:
 
 
 def study(rule_sets: dict[str, ControllerConfig], cadence: Cadence, curves_per_family: int,
-          seed: int) -> dict[str, list[FamilySummary]]:
+          seed: int, show_progress: bool = False) -> dict[str, list[FamilySummary]]:
     """Every rule set on the same curves and draws: per rule set, one summary per family."""
     rng = random.Random(seed)
     drawn = [(curve, draw_successes(curve, cadence.episodes, rng))
              for family in FAMILIES for curve in (draw_curve(family, cadence, rng)
                                                   for _ in range(curves_per_family))]
     results = {}
+    total = len(rule_sets) * len(drawn)
+    progress = CountProgress(total, "controller study", "curve") if show_progress else None
     for name, config in rule_sets.items():
         config = dataclasses.replace(config, stage_one_max_steps=cadence.budget, two_stage=True)
         outcomes = {family: [] for family in FAMILIES}
         for curve, successes in drawn:
             outcomes[curve.family].append(run_stage_one(config, curve, successes, cadence.episodes))
         results[name] = [summarise(family, outcomes[family]) for family in FAMILIES]
+        if progress is not None:
+            progress.update(len(results) * len(drawn), name)
+    if progress is not None:
+        progress.close()
     return results
 
 
@@ -295,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             write_atomically(args.markdown, text)
         return 0
     cadence = cadence_of(config, args.episodes, args.steps_per_version)
-    results = study(rule_sets, cadence, args.curves, args.seed)
+    results = study(rule_sets, cadence, args.curves, args.seed, show_progress=True)
     text = format_study(results, cadence) + "\n"
     print(text, end="")
     if args.markdown:

@@ -169,7 +169,8 @@ class RunConfig:
 
 def unreachable_decisions(config: RunConfig) -> list[str]:
     """Why the controller could not end a stage by a plateau or drop before its step budget, one line per
-    stage (empty: it can). Such a run switches and stops by budget alone, so its "automatic" switch is a
+    stage (empty: it can), and for stage two also when only an early switch leaves it room before
+    ``run.max_steps``. Such a run switches and stops by budget alone, so its "automatic" switch is a
     step count; the lines name the keys to change."""
     controller, every = config.controller, config.eval.eval_every
     ceiling = config.run.max_steps
@@ -195,6 +196,13 @@ def unreachable_decisions(config: RunConfig) -> list[str]:
                 f"gives {before_budget} evaluations before {budget_key} = {budget:,}, and the "
                 f"{controller.rule} rule needs {needed} ({rule_keys}); evaluate more often or raise the "
                 "budget")
+        elif stage == 2 and ceiling - needed * steps_per_version < stage_one_budget:
+            latest = ceiling - needed * steps_per_version
+            lines.append(
+                f"stage two can end by a plateau or drop only after a switch before step {latest:,}: a later "
+                f"switch leaves fewer than the {needed} evaluations the {controller.rule} rule needs "
+                f"({rule_keys}) before run.max_steps = {ceiling:,}, and stage two ends there; raise "
+                "run.max_steps or evaluate more often")
     return lines
 
 

@@ -76,6 +76,12 @@ def test_a_cadence_too_sparse_to_decide_is_named_with_its_keys():
 def test_the_shipped_decision_configs_can_decide():
     assert unreachable_decisions(load_run_config([])) == []
     decide = load_run_config([*CANARY_IV, CONFIGS / "results" / "canary_decide.toml"])
-    assert unreachable_decisions(decide) == []
+    late = unreachable_decisions(decide)  # seed 0 switched at step 5,200: its stage two could not decide
+    assert late == ["stage two can end by a plateau or drop only after a switch before step 5,120: a later "
+                    "switch leaves fewer than the 8 evaluations the trend rule needs (controller.window, "
+                    "controller.min_evals) before run.max_steps = 8,000, and stage two ends there; raise "
+                    "run.max_steps or evaluate more often"]
+    assert unreachable_decisions(load_run_config([*CANARY_IV, CONFIGS / "results" / "canary_decide.toml"],
+                                                 ["run.max_steps=8500"])) == []
     forced = load_run_config(CANARY_IV, ["controller.force_switch_at_eval=1", "controller.two_stage=false"])
     assert unreachable_decisions(forced) == []

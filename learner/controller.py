@@ -9,8 +9,9 @@ as its Fig. 5; this controller picks it from the success rates the evaluator rep
 Two rule sets decide when a stage has stopped improving (``rule``); the step budgets end a stage under
 either. ``trend`` (the default) judges the curve's recent slope; ``peak`` compares each estimate with the
 stage's peak, pair by pair. ``python -m learner.controller_study`` measures both on simulated curves:
-with 10-20 episodes per version the pairwise rules rarely see a plateau before a budget, because one
-estimate's noise band is wider than the changes they look for.
+a curve that rises by less than one estimate's noise band per evaluation looks flat to the pairwise
+rule, which then switches most still-rising curves (86-100 % at 20 episodes per version, 62 % at 100);
+the trend rule pools a window's episodes and sees the rise.
 
 Trend rule, per stage:
 
@@ -152,7 +153,6 @@ class ControllerConfig:
         for name, value in {"batch_scale": self.batch_scale, "updates_scale": self.updates_scale}.items():
             if value <= 0.0:
                 raise ValueError(f"{name} must be positive, got {value}")
-
 
     def evaluations_to_decide(self, stage: int) -> int:
         """The fewest evaluations of a stage after which a plateau or drop can end it. Stage two's peak

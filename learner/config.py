@@ -139,7 +139,7 @@ def _quickstart_trainer() -> TrainerConfig:
 
 
 def _quickstart_controller() -> ControllerConfig:
-    return ControllerConfig(window=5, min_rise=0.1, patience=3, drop_k=2, min_evals=3,
+    return ControllerConfig(window=5, min_rise=0.1, min_peak_success=0.3, patience=3, drop_k=2, min_evals=3,
                             stage_one_max_steps=2000, stage_two_max_steps=1000)
 
 

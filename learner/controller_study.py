@@ -8,7 +8,10 @@ what it decided against the truth it could not see:
 - ``plateau``: a saturating rise that comes within 0.02 of its final level at a known step;
 - ``peak``: the same rise up to a peak, then a linear decline (overfitting);
 - ``flat``: a noisy curve that never moves (its plateau is at the first evaluation);
-- ``rising``: a straight rise over the whole budget (+0.3 to +0.55): a switch before the budget is false.
+- ``rising``: a straight rise over the whole budget (+0.3 to +0.55): a switch before the budget is false;
+- ``late``: flat near zero (0-0.2) until a take-off at 0.15-0.6 of the budget (the quickstarts take off
+  at about half of theirs), then a saturating rise to its plateau 0.2-0.35 of the budget later: a switch
+  before that plateau came too early.
 
 Per rule set and family it reports how often the stage ends by a plateau or drop before the step
 budget, the detection delay after the true plateau or peak (versions and steps), and the regret of
@@ -42,7 +45,7 @@ from common.contracts import EvalResult, Trigger
 from common.progress import CountProgress
 from learner.controller import Controller, ControllerConfig
 
-FAMILIES = ("plateau", "peak", "flat", "rising")
+FAMILIES = ("plateau", "peak", "flat", "rising", "late")
 PLATEAU_TOLERANCE = 0.02
 """A saturating curve has reached its plateau once it is within this of its final level."""
 DECIDING_TRIGGERS = (Trigger.PLATEAU, Trigger.DROP_PAST_PEAK)
@@ -104,6 +107,13 @@ def draw_curve(family: str, cadence: Cadence, rng: random.Random) -> Curve:
         rates = tuple(saturating(step, start, final, peak_step) if step <= peak_step
                       else max(0.0, top - decline * (step - peak_step) / budget) for step in steps)
         return Curve(family, steps, rates, round(peak_step))
+    if family == "late":
+        floor, final = rng.uniform(0.0, 0.2), rng.uniform(0.5, 0.95)
+        take_off = rng.uniform(0.15, 0.6) * budget
+        rise_steps = rng.uniform(0.2, 0.35) * budget
+        rates = tuple(floor if step <= take_off else saturating(step - take_off, floor, final, rise_steps)
+                      for step in steps)
+        return Curve(family, steps, rates, round(take_off + rise_steps))
     raise ValueError(f"unknown curve family {family!r}; families: {', '.join(FAMILIES)}")
 
 
@@ -151,6 +161,8 @@ class FamilySummary:
     family: str
     curves: int
     decided_fraction: float
+    early_fraction: float
+    """Ended by a plateau or drop before the curve's true plateau or peak."""
     median_delay_versions: float | None
     median_delay_steps: float | None
     median_regret: float
@@ -163,6 +175,7 @@ def summarise(family: str, outcomes: list[Outcome]) -> FamilySummary:
     return FamilySummary(
         family=family, curves=len(outcomes),
         decided_fraction=sum(o.decided for o in outcomes) / len(outcomes),
+        early_fraction=sum(o.delay_steps is not None and o.delay_steps < 0 for o in outcomes) / len(outcomes),
         median_delay_versions=statistics.median(o.delay_versions for o in delays) if delays else None,
         median_delay_steps=statistics.median(o.delay_steps for o in delays) if delays else None,
         median_regret=statistics.median(regrets),
@@ -218,17 +231,19 @@ def format_study(results: dict[str, list[FamilySummary]], cadence: Cadence) -> s
              f"({len(cadence.steps())} versions).", "",
              "| rules | plateau: decided | peak: decided | rising: false switches | flat: decided "
              "| median delay, plateau / peak (versions; steps) | median regret plateau / peak / rising "
-             "| p90 regret plateau / peak |", "|---" * 8 + "|"]
+             "| p90 regret plateau / peak | late rise: switched before its plateau; median regret |",
+             "|---" * 9 + "|"]
     for name, summaries in results.items():
         by = {s.family: s for s in summaries}
-        plateau, peak, flat, rising = by["plateau"], by["peak"], by["flat"], by["rising"]
+        plateau, peak, flat, rising, late = by["plateau"], by["peak"], by["flat"], by["rising"], by["late"]
         lines.append(
             f"| {name} | {plateau.decided_fraction:.0%} | {peak.decided_fraction:.0%} "
             f"| {rising.decided_fraction:.0%} | {flat.decided_fraction:.0%} "
             f"| {cell(plateau.median_delay_versions)} / {cell(peak.median_delay_versions)}; "
             f"{cell(plateau.median_delay_steps, 0)} / {cell(peak.median_delay_steps, 0)} "
             f"| {plateau.median_regret:.3f} / {peak.median_regret:.3f} / {rising.median_regret:.3f} "
-            f"| {plateau.p90_regret:.3f} / {peak.p90_regret:.3f} |")
+            f"| {plateau.p90_regret:.3f} / {peak.p90_regret:.3f} "
+            f"| {late.early_fraction:.0%}; {late.median_regret:.3f} |")
     return "\n".join(lines)
 
 

@@ -29,6 +29,9 @@ def test_curve_families_have_the_truth_they_claim():
     peak = draw_curve("peak", cadence, rng)
     top = max(range(len(peak.rates)), key=peak.rates.__getitem__)
     assert peak.rates[-1] < peak.rates[top] and peak.steps[top] <= peak.change_step + 400
+    late = draw_curve("late", cadence, rng)
+    take_off = next(i for i, rate in enumerate(late.rates) if rate != late.rates[0])
+    assert take_off >= 2 and late.rates[-1] > late.rates[0] + 0.25
     rising = draw_curve("rising", cadence, rng)
     assert rising.change_step is None
     assert all(b > a for a, b in zip(rising.rates, rising.rates[1:], strict=False))
@@ -49,6 +52,17 @@ def test_a_few_hundred_curves_separate_a_sparse_cadence_from_a_dense_one():
     assert dense["rising"].median_delay_versions is None
 
 
+def test_a_success_floor_keeps_late_risers_from_switching_on_their_floor():
+    """The quickstarts sit near zero for half of stage one: min_peak_success keeps that from being a
+    plateau."""
+    cadence = Cadence(episodes=100, steps_per_version=2000, budget=35000)
+    rules = {str(floor): ControllerConfig(rule="trend", window=8, trend_z=1.5, min_rise=0.1,
+                                          min_peak_success=floor) for floor in (0.0, 0.3)}
+    late = {name: next(s for s in summaries if s.family == "late")
+            for name, summaries in study(rules, cadence, 60, seed=0).items()}
+    assert late["0.0"].early_fraction > 0.2 and late["0.3"].early_fraction < late["0.0"].early_fraction / 2
+
+
 def test_the_study_is_reproducible_and_writes_its_json(tmp_path, capsys):
     out = tmp_path / "study.json"
     args = [*CANARY_DECIDE, "--curves", "30", "--seed", "3", "--json", str(out)]
@@ -60,7 +74,7 @@ def test_the_study_is_reproducible_and_writes_its_json(tmp_path, capsys):
     payload = json.loads(out.read_text())
     assert payload["rule_sets"]["this config"]["config"]["window"] == 8
     assert [f["family"] for f in payload["rule_sets"]["this config"]["families"]] == [
-        "plateau", "peak", "flat", "rising"]
+        "plateau", "peak", "flat", "rising", "late"]
 
 
 def test_replay_of_a_committed_run_shows_why_only_the_budget_decided(capsys):

@@ -2,15 +2,21 @@
 PY=.venv/bin/python
 
 # train_run RUN_DIR LEARNER_ARGS...: start the learner run in RUN_DIR with the given arguments, resume it
-# where an earlier call was interrupted (a config but no summary), or do nothing once it has finished.
+# where an earlier call was interrupted (a config but no summary, or a summary of a Ctrl-C / SIGTERM
+# stop), or do nothing once it has finished.
 train_run() {
   local run=$1
   shift
-  if [ -f "$run/config.json" ] && [ ! -f "$run/summary.json" ]; then
+  if [ -f "$run/config.json" ] && { [ ! -f "$run/summary.json" ] || stopped_by_signal "$run"; }; then
     $PY -m learner.main --resume "$run"
   elif [ ! -f "$run/summary.json" ]; then
     $PY -m learner.main --run-dir "$run" "$@"
   fi
+}
+
+# stopped_by_signal RUN: true when RUN's summary says a signal stopped it (it is resumable, not finished).
+stopped_by_signal() {
+  grep -q '"stopped_by_signal": "' "$1/summary.json"
 }
 
 # The small files of each finished, evaluated run (config, logs, summary, evaluation; no checkpoints)

@@ -160,6 +160,11 @@ class RunConfig:
     metrics: MetricsSection = field(default_factory=MetricsSection)
     data_parallel: DataParallelSection = field(default_factory=DataParallelSection)
 
+    def stage_one_step_limit(self) -> int:
+        """The step at which stage one ends at the latest: its budget, capped by ``run.max_steps``."""
+        budget = self.controller.stage_one_max_steps
+        return self.run.max_steps if budget is None else min(self.run.max_steps, budget)
+
     def __post_init__(self):
         if self.trainer.batch_size < self.data_parallel.workers:
             raise ConfigError(f"trainer.batch_size: {self.trainer.batch_size} cannot be split over "
@@ -174,7 +179,7 @@ def unreachable_decisions(config: RunConfig) -> list[str]:
     step count; the lines name the keys to change."""
     controller, every = config.controller, config.eval.eval_every
     ceiling = config.run.max_steps
-    stage_one_budget = min(ceiling, controller.stage_one_max_steps or ceiling)
+    stage_one_budget = config.stage_one_step_limit()
     stages = [(1, stage_one_budget, config.trainer.updates_per_round, "controller.stage_one_max_steps")]
     if controller.two_stage:
         stage_two_budget = controller.stage_two_max_steps or max(0, ceiling - stage_one_budget)
@@ -196,8 +201,7 @@ def unreachable_decisions(config: RunConfig) -> list[str]:
                 f"gives {before_budget} evaluations before {budget_key} = {budget:,}, and the "
                 f"{controller.rule} rule needs {needed} ({rule_keys}); evaluate more often or raise the "
                 "budget")
-        elif stage == 2 and ceiling - needed * steps_per_version < stage_one_budget:
-            latest = ceiling - needed * steps_per_version
+        elif stage == 2 and (latest := ceiling - needed * steps_per_version) < stage_one_budget:
             lines.append(
                 f"stage two can end by a plateau or drop only after a switch before step {latest:,}: a later "
                 f"switch leaves fewer than the {needed} evaluations the {controller.rule} rule needs "

@@ -364,7 +364,7 @@ class Controller:
             "evals_since_peak": self._evals_since_peak,
             "consecutive_drops": self._consecutive_drops,
         }
-        ending = self._trigger(result, numbers)
+        ending = self._trigger(result, numbers, trend)
         if ending is None:
             if self._evals_in_stage < config.min_evals:
                 progress += f"; decisions wait for {config.min_evals} evaluations in this stage"
@@ -452,7 +452,8 @@ class Controller:
                 )
         return None
 
-    def _trigger(self, result: EvalResult, numbers: dict[str, Any]) -> tuple[Trigger, str] | None:
+    def _trigger(self, result: EvalResult, numbers: dict[str, Any],
+                 trend: Trend | None) -> tuple[Trigger, str] | None:
         """What ends the current stage at this result and why, in words; None if nothing does."""
         config = self.config
         forced_at = config.force_switch_at_eval
@@ -465,7 +466,7 @@ class Controller:
         if self._evals_in_stage < config.min_evals or not self._learning_started():
             return None
         if config.rule == "trend":
-            return self._trend_trigger()
+            return self._trend_trigger(trend)
         if self._consecutive_drops >= config.drop_k:
             shortfall = self._best.success_rate - result.success_rate
             return Trigger.DROP_PAST_PEAK, (
@@ -481,8 +482,7 @@ class Controller:
             )
         return None
 
-    def _trend_trigger(self) -> tuple[Trigger, str] | None:
-        trend = self._window_trend()
+    def _trend_trigger(self, trend: Trend | None) -> tuple[Trigger, str] | None:
         if trend is None:
             return None
         _, upper = self._window_rise(trend)

@@ -127,8 +127,6 @@ class Outcome:
 
     decided: bool
     """The stage ended by a plateau or drop before its budget."""
-    trigger: Trigger
-    end_step: int
     delay_versions: int | None
     delay_steps: int | None
     regret: float
@@ -153,7 +151,7 @@ def run_stage_one(config: ControllerConfig, curve: Curve, successes: tuple[int, 
         change_index = next(i for i, step in enumerate(curve.steps) if step >= curve.change_step)
         delay_versions = end_index - change_index
         delay_steps = curve.steps[end_index] - curve.change_step
-    return Outcome(decided, trigger, curve.steps[end_index], delay_versions, delay_steps, regret)
+    return Outcome(decided, delay_versions, delay_steps, regret)
 
 
 @dataclass(frozen=True)
@@ -272,10 +270,9 @@ def replay(run_dir: Path, rule_sets: dict[str, ControllerConfig]) -> list[str]:
 
 
 def cadence_of(config, episodes: int | None, steps_per_version: int | None) -> Cadence:
-    budget = config.controller.stage_one_max_steps or config.run.max_steps
     every = config.eval.eval_every * config.trainer.updates_per_round
     return Cadence(episodes=episodes or config.eval.episodes, steps_per_version=steps_per_version or every,
-                   budget=min(budget, config.run.max_steps))
+                   budget=config.stage_one_step_limit())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -330,8 +330,7 @@ class Run:
         """The step at which the current stage ends at the latest (run.max_steps caps both stages)."""
         limits, ceiling = self.config.controller, self.config.run.max_steps
         if self.trainer.stage == 1:
-            budget = limits.stage_one_max_steps
-            return ceiling if budget is None else min(ceiling, budget)
+            return self.config.stage_one_step_limit()
         if limits.stage_two_max_steps is None:
             return ceiling
         start = self.state.stage_two_start if self.state.stage_two_start is not None else self.trainer.step

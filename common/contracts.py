@@ -150,6 +150,13 @@ class Evaluation:
     reused_episodes: int = 0
     """Episodes an interrupted run had played (resumed, not replayed): ``wall_seconds`` and
     ``episodes_per_second`` cover only the others."""
+    top_up_episodes: int = 0
+    """Of ``episodes``, those played on the evaluator's top-up seeds to confirm a decision
+    (``controller.confirm_episodes``); a record whose episodes all are is the top-up itself."""
+
+    @property
+    def is_top_up(self) -> bool:
+        return self.top_up_episodes == self.episodes
 
     @property
     def mean_return(self) -> float | None:

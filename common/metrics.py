@@ -46,6 +46,8 @@ EPISODE_WALL_SECONDS = Histogram(f"{PREFIX}_eval_episode_wall_seconds", "Wall ti
 ACTOR_RESTARTS = _counter("actor_restarts", "Env actor deaths (each followed by a restart and a rerun)")
 CONTROLLER_DECISIONS = _counter("controller_decisions", "Controller decisions, by action and trigger",
                                 ("action", "reason"))
+EVAL_CONFIRMATIONS = _counter("eval_confirmations",
+                              "Top-ups asked for before a plateau or drop ended a stage (confirm_episodes)")
 PENDING_EVALUATIONS = _gauge("pending_evaluations", "Weights versions submitted and not yet evaluated")
 
 ACTOR_EPISODES_NAME = "gp2e_actor_episodes"

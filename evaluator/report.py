@@ -5,7 +5,8 @@
 which the controller switched and stopped labelled with what triggered them (plateau, drop, step
 budget), and below it the training and validation loss. ``report.md`` has the success of the chosen
 checkpoint in the paper's Table I form, every evaluation with its interval (the numbers of
-``eval.jsonl``) and the controller's decisions with their triggers. Everything is read from the run
+``eval.jsonl``, a confirmation's top-up pooled into its version) and the controller's decisions with
+their triggers. Everything is read from the run
 directory's files, so a crashed or still running run can be reported too.
 """
 
@@ -20,6 +21,7 @@ from typing import Any
 from common.cli import run_cli
 from common.jsonl import read_jsonl
 from common.run_files import RunFiles
+from evaluator.history import evaluations_by_version
 from evaluator.stats import format_table
 
 FIGURE_SIZE_INCHES = (10.0, 8.0)
@@ -48,7 +50,8 @@ class RunRecords:
     def load(cls, run_dir: str | Path) -> RunRecords:
         files = RunFiles(run_dir)
         return cls(run_dir=files.root, config=files.read_config(), rounds=read_jsonl(files.train_log),
-                   evaluations=sorted(read_jsonl(files.eval_log), key=lambda record: record["version"]),
+                   evaluations=[evaluation.to_dict() for _, evaluation in sorted(
+                       evaluations_by_version(read_jsonl(files.eval_log)).items())],
                    decisions=read_jsonl(files.controller_log), summary=files.read_summary())
 
     @property
@@ -205,8 +208,11 @@ def evaluations_table(run: RunRecords) -> str:
     lines = ["| version | step | stage | successes | success rate | 95% CI | episodes/s | actor deaths |",
              "|---|---|---|---|---|---|---|---|"]
     for record in run.evaluations:
+        top_up = record.get("top_up_episodes", 0)
+        confirmed = f" ({record['episodes'] - top_up} + {top_up} to confirm)" if top_up else ""
         lines.append(f"| {record['version']} | {record['step']} | {record['stage']} | "
-                     f"{record['successes']}/{record['episodes']} | {record['success_rate']:.3f} | "
+                     f"{record['successes']}/{record['episodes']}{confirmed} | "
+                     f"{record['success_rate']:.3f} | "
                      f"[{record['ci_low']:.3f}, {record['ci_high']:.3f}] | "
                      f"{record['episodes_per_second']:.3f} | {record['actor_deaths']} |")
     return "\n".join(lines)

@@ -71,6 +71,15 @@ class EvalConfig:
     def seeds(self) -> list[int]:
         return [self.seed_base + index for index in range(self.episodes)]
 
+    def top_up_seeds(self, count: int) -> list[int]:
+        """The seeds a confirmation adds to a version's evaluation: the next ``count`` after the seed
+        list, the same for every version, so topped-up versions stay comparable pair by pair."""
+        return [self.seed_base + self.episodes + index for index in range(count)]
+
+    def seed_range(self, top_up_episodes: int = 0) -> range:
+        """Every seed an evaluation may play (demo seeds must stay out of it)."""
+        return range(self.seed_base, self.seed_base + self.episodes + top_up_episodes)
+
 
 class EvaluatorError(RuntimeError):
     """Evaluation cannot go on (an env actor keeps dying)."""
@@ -84,6 +93,7 @@ class _Pending:
     results: dict[int, dict[str, Any]] = field(default_factory=dict)
     deaths: int = 0
     reused: int = 0
+    top_up: bool = False
 
 
 class Evaluator:
@@ -156,11 +166,14 @@ class Evaluator:
         return added
 
     def submit(self, version: WeightsVersion, weights: dict[str, Any], seeds: list[int] | None = None,
-               finished: Mapping[int, dict[str, Any]] | None = None) -> None:
+               finished: Mapping[int, dict[str, Any]] | None = None, top_up: int = 0) -> None:
         """Queue an evaluation of ``weights`` (numpy state dict) on the fixed seed list (or ``seeds``);
         returns at once. ``finished`` holds the results of seeds an interrupted run already played: only
-        the others are played, and the evaluation's summary covers all."""
+        the others are played, and the evaluation's summary covers all. ``top_up``: instead, play this
+        many episodes on the top-up seeds, for a version whose evaluation is in (its record is marked)."""
         self._raise_failure()
+        if top_up:
+            seeds = self.config.top_up_seeds(top_up)
         seeds = list(seeds) if seeds is not None else self.config.seeds()
         if not seeds or len(set(seeds)) != len(seeds):
             raise ValueError(f"an evaluation needs distinct seeds, got {seeds}")
@@ -170,7 +183,7 @@ class Evaluator:
             if version.version in self._pending:
                 raise ValueError(f"version {version.version} is already being evaluated")
             self._pending[version.version] = _Pending(version, seeds, time.perf_counter(), dict(known),
-                                                      reused=len(known))
+                                                      reused=len(known), top_up=bool(top_up))
             self.episodes_finished += len(known)
             self.successes_finished += sum(bool(result["success"]) for result in known.values())
         if len(known) == len(seeds):
@@ -310,5 +323,5 @@ def summarise(job: _Pending) -> Evaluation:
         episodes=len(results),
         success_rate=successes / len(results), ci_low=low, ci_high=high, wall_seconds=wall,
         episodes_per_second=played / wall if wall > 0 else 0.0, actor_deaths=job.deaths,
-        results=results, reused_episodes=job.reused,
+        results=results, reused_episodes=job.reused, top_up_episodes=len(results) if job.top_up else 0,
     )

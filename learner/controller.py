@@ -76,6 +76,8 @@ Action = Literal["continue", "switch_to_stage_two", "stop"]
 RULES = ("trend", "peak")
 STATE_FORMAT = 1
 BUDGET_STOP_WORDS = "step budget reached"
+DECIDING_TRIGGERS = (Trigger.PLATEAU, Trigger.DROP_PAST_PEAK)
+"""The triggers the evaluation curve decides (the others are budgets, forced switches and late results)."""
 
 
 def stop_was_a_budget(history: list[dict[str, Any]]) -> bool:
@@ -123,6 +125,9 @@ class ControllerConfig:
     """Switch at this stage-one evaluation at the latest (end-to-end tests)."""
     two_stage: bool = True
     """False: a stage-one plateau, drop or budget stops the run (the paper's ablations without #F)."""
+    confirm_episodes: int = 0
+    """When a plateau or drop would end a stage, first evaluate that version on this many more episodes
+    (the evaluator's top-up seeds) and decide on the pooled episodes; 0: decide at once."""
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -153,6 +158,9 @@ class ControllerConfig:
         for name, value in {"batch_scale": self.batch_scale, "updates_scale": self.updates_scale}.items():
             if value <= 0.0:
                 raise ValueError(f"{name} must be positive, got {value}")
+        if self.confirm_episodes < 0:
+            raise ValueError(f"confirm_episodes must be >= 0 (0: decide at once), got "
+                             f"{self.confirm_episodes}")
 
     def evaluations_to_decide(self, stage: int) -> int:
         """The fewest evaluations of a stage after which a plateau or drop can end it. Stage two's peak
@@ -221,6 +229,7 @@ class Controller:
         self._stage_results: list[EvalResult] = []
         self._stage_two_origin_step: int | None = None
         self._history: list[dict[str, Any]] = []
+        self._previewing = False
 
     @classmethod
     def resume(
@@ -283,6 +292,22 @@ class Controller:
         if self._stage != 2 or self._stage_two_origin_step is None:
             raise ValueError("stage_two_started is only meaningful right after a switch to stage two")
         self._stage_two_origin_step = max(self._stage_two_origin_step, step)
+
+    def preview(self, result: EvalResult) -> Decision:
+        """What ``observe(result)`` would decide, leaving this controller as it is and logging nothing."""
+        trial = Controller(self.config, self._batch_size, self._updates_per_round)
+        trial.load_state_dict({**self._snapshot(), "history": []})
+        trial._previewing = True
+        return trial.observe(result)
+
+    def needs_confirmation(self, result: EvalResult) -> bool:
+        """A plateau or drop would end the stage at ``result`` and ``confirm_episodes`` asks that it be
+        confirmed: the learner tops the version's evaluation up first, and observes the pooled result.
+
+        A false plateau on a still-rising curve is one noisy window; the top-up re-tests exactly that
+        window at the moment it matters, which the study finds cheaper than more episodes per version.
+        """
+        return self.config.confirm_episodes > 0 and self.preview(result).trigger in DECIDING_TRIGGERS
 
     def observe(self, result: EvalResult) -> Decision:
         """Take one evaluation result and decide; the decision is logged before it is returned."""
@@ -566,6 +591,8 @@ class Controller:
         return better
 
     def _record(self, result: EvalResult, decision: Decision, numbers: dict[str, Any]) -> None:
+        if self._previewing:
+            return
         record = {
             "time": time.time(),
             "result": dataclasses.asdict(result),

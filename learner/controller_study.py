@@ -14,9 +14,11 @@ what it decided against the truth it could not see:
   before that plateau came too early.
 
 Per rule set and family it reports how often the stage ends by a plateau or drop before the step
-budget, the detection delay after the true plateau or peak (versions and steps), and the regret of
+budget, the detection delay after the true plateau or peak (versions and steps), the regret of
 the checkpoint the stage hands on (the best version by the controller's estimates): the best true
-success over the budget's versions minus the chosen version's true success. Every rule set sees the
+success over the budget's versions minus the chosen version's true success, and the evaluation
+episodes the stage cost. A rule set with ``confirm_episodes`` tops up a version on which it would
+decide, as the learner does, from draws every rule set shares. Every rule set sees the
 same curves and the same draws, so their differences are not sampling noise between them.
 
 The cadence comes from a run config (``--config``, layered like ``learner.main``'s): steps per version =
@@ -43,12 +45,11 @@ from common.cli import run_cli
 from common.config import ConfigError
 from common.contracts import EvalResult, Trigger
 from common.progress import CountProgress
-from learner.controller import Controller, ControllerConfig
+from learner.controller import DECIDING_TRIGGERS, Controller, ControllerConfig
 
 FAMILIES = ("plateau", "peak", "flat", "rising", "late")
 PLATEAU_TOLERANCE = 0.02
 """A saturating curve has reached its plateau once it is within this of its final level."""
-DECIDING_TRIGGERS = (Trigger.PLATEAU, Trigger.DROP_PAST_PEAK)
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,19 @@ def draw_successes(curve: Curve, episodes: int, rng: random.Random) -> tuple[int
     return tuple(sum(rng.random() < rate for _ in range(episodes)) for rate in curve.rates)
 
 
+def draw_top_ups(curve: Curve, episodes: int, rng: random.Random) -> tuple[tuple[int, ...], ...]:
+    """Per version, the running success count of up to ``episodes`` confirmation episodes: a rule set
+    confirming with n episodes takes the n-th count, so every rule set sees the same draws."""
+    counts = []
+    for rate in curve.rates:
+        running, total = [0], 0
+        for _ in range(episodes):
+            total += rng.random() < rate
+            running.append(total)
+        counts.append(tuple(running))
+    return tuple(counts)
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What one rule set decided on one curve."""
@@ -130,16 +144,26 @@ class Outcome:
     delay_versions: int | None
     delay_steps: int | None
     regret: float
+    episodes: int
+    """Evaluation episodes the stage played, confirmations included."""
 
 
-def run_stage_one(config: ControllerConfig, curve: Curve, successes: tuple[int, ...],
-                  episodes: int) -> Outcome:
-    """Feed one curve's draws to a fresh controller until stage one ends; score its decision."""
+def run_stage_one(config: ControllerConfig, curve: Curve, successes: tuple[int, ...], episodes: int,
+                  top_ups: tuple[tuple[int, ...], ...] = ()) -> Outcome:
+    """Feed one curve's draws to a fresh controller until stage one ends; score its decision. With
+    ``confirm_episodes``, a result that would end the stage is first pooled with that many of
+    ``top_ups``' draws, as the learner does."""
     controller = Controller(config, batch_size=64, updates_per_round=100)
-    trigger, end_index = Trigger.NONE, len(curve.steps) - 1
+    trigger, end_index, played = Trigger.NONE, len(curve.steps) - 1, 0
+    confirm = config.confirm_episodes
     for index, (step, count) in enumerate(zip(curve.steps, successes, strict=True)):
-        decision = controller.observe(EvalResult(version=index + 1, step=step, stage=1, successes=count,
-                                                 episodes=episodes))
+        result = EvalResult(version=index + 1, step=step, stage=1, successes=count, episodes=episodes)
+        played += episodes
+        if controller.needs_confirmation(result):
+            result = dataclasses.replace(result, successes=count + top_ups[index][confirm],
+                                         episodes=episodes + confirm)
+            played += confirm
+        decision = controller.observe(result)
         if decision.action != "continue":
             trigger, end_index = decision.trigger, index
             break
@@ -151,7 +175,7 @@ def run_stage_one(config: ControllerConfig, curve: Curve, successes: tuple[int, 
         change_index = next(i for i, step in enumerate(curve.steps) if step >= curve.change_step)
         delay_versions = end_index - change_index
         delay_steps = curve.steps[end_index] - curve.change_step
-    return Outcome(decided, delay_versions, delay_steps, regret)
+    return Outcome(decided, delay_versions, delay_steps, regret, played)
 
 
 @dataclass(frozen=True)
@@ -165,6 +189,8 @@ class FamilySummary:
     median_delay_steps: float | None
     median_regret: float
     p90_regret: float
+    mean_episodes: float
+    """Evaluation episodes per stage, confirmations included: what the rule set costs."""
 
 
 def summarise(family: str, outcomes: list[Outcome]) -> FamilySummary:
@@ -177,24 +203,29 @@ def summarise(family: str, outcomes: list[Outcome]) -> FamilySummary:
         median_delay_versions=statistics.median(o.delay_versions for o in delays) if delays else None,
         median_delay_steps=statistics.median(o.delay_steps for o in delays) if delays else None,
         median_regret=statistics.median(regrets),
-        p90_regret=regrets[min(len(regrets) - 1, math.ceil(0.9 * len(regrets)) - 1)])
+        p90_regret=regrets[min(len(regrets) - 1, math.ceil(0.9 * len(regrets)) - 1)],
+        mean_episodes=statistics.fmean(o.episodes for o in outcomes))
 
 
 def study(rule_sets: dict[str, ControllerConfig], cadence: Cadence, curves_per_family: int,
           seed: int, show_progress: bool = False) -> dict[str, list[FamilySummary]]:
     """Every rule set on the same curves and draws: per rule set, one summary per family."""
     rng = random.Random(seed)
-    drawn = [(curve, draw_successes(curve, cadence.episodes, rng))
-             for family in FAMILIES for curve in (draw_curve(family, cadence, rng)
-                                                  for _ in range(curves_per_family))]
+    curves = [draw_curve(family, cadence, rng) for family in FAMILIES for _ in range(curves_per_family)]
+    drawn = [(curve, draw_successes(curve, cadence.episodes, rng)) for curve in curves]
+    most_confirming = max(config.confirm_episodes for config in rule_sets.values())
+    top_up_rng = random.Random(seed + 1)  # apart, so that the draws above do not depend on the rule sets
+    top_ups = [draw_top_ups(curve, most_confirming, top_up_rng) if most_confirming else ()
+               for curve in curves]
     results = {}
     total = len(rule_sets) * len(drawn)
     progress = CountProgress(total, "controller study", "curve") if show_progress else None
     for name, config in rule_sets.items():
         config = dataclasses.replace(config, stage_one_max_steps=cadence.budget, two_stage=True)
         outcomes = {family: [] for family in FAMILIES}
-        for curve, successes in drawn:
-            outcomes[curve.family].append(run_stage_one(config, curve, successes, cadence.episodes))
+        for (curve, successes), curve_top_ups in zip(drawn, top_ups, strict=True):
+            outcomes[curve.family].append(run_stage_one(config, curve, successes, cadence.episodes,
+                                                        curve_top_ups))
         results[name] = [summarise(family, outcomes[family]) for family in FAMILIES]
         if progress is not None:
             progress.update(len(results) * len(drawn), name)
@@ -203,11 +234,16 @@ def study(rule_sets: dict[str, ControllerConfig], cadence: Cadence, curves_per_f
     return results
 
 
-def alternative_rule_sets(config: ControllerConfig) -> dict[str, ControllerConfig]:
-    """The config's own rules and the alternatives the study compares them with."""
-    peak = dataclasses.replace(config, rule="peak")
+def alternative_rule_sets(config: ControllerConfig, episodes: int) -> dict[str, ControllerConfig]:
+    """The config's own rules and the alternatives the study compares them with: the peak rule, trend
+    windows and thresholds, and confirmations of one and two versions' worth of ``episodes``."""
+    peak = dataclasses.replace(config, rule="peak", confirm_episodes=0)
     sets = {
         "this config": config,
+        "this config, deciding at once": dataclasses.replace(config, confirm_episodes=0),
+        f"this config, confirming on {episodes}": dataclasses.replace(config, confirm_episodes=episodes),
+        f"this config, confirming on {2 * episodes}": dataclasses.replace(config,
+                                                                            confirm_episodes=2 * episodes),
         "peak, patience 3, drop_k 2": dataclasses.replace(peak, patience=3, drop_k=2),
         "peak, patience 5, drop_k 3": dataclasses.replace(peak, patience=5, drop_k=3),
     }
@@ -215,8 +251,19 @@ def alternative_rule_sets(config: ControllerConfig) -> dict[str, ControllerConfi
         for trend_z in (1.0, 1.5):
             for min_rise in (0.05, 0.1, 0.14, 0.2):
                 sets[f"trend, window {window}, z {trend_z}, min_rise {min_rise}"] = dataclasses.replace(
-                    config, rule="trend", window=window, trend_z=trend_z, min_rise=min_rise)
-    return sets
+                    config, rule="trend", window=window, trend_z=trend_z, min_rise=min_rise,
+                    confirm_episodes=0)
+    for trend_z in (0.5, 1.0):
+        for min_rise in (0.1, 0.14):
+            for confirm in (episodes, 2 * episodes):
+                sets[f"trend, window 8, z {trend_z}, min_rise {min_rise}, confirming on {confirm}"] = (
+                    dataclasses.replace(config, rule="trend", window=8, trend_z=trend_z, min_rise=min_rise,
+                                        confirm_episodes=confirm))
+    distinct: dict[str, ControllerConfig] = {}
+    for name, rules in sets.items():
+        if rules not in distinct.values():
+            distinct[name] = rules
+    return distinct
 
 
 def format_study(results: dict[str, list[FamilySummary]], cadence: Cadence) -> str:
@@ -229,8 +276,9 @@ def format_study(results: dict[str, list[FamilySummary]], cadence: Cadence) -> s
              f"({len(cadence.steps())} versions).", "",
              "| rules | plateau: decided | peak: decided | rising: false switches | flat: decided "
              "| median delay, plateau / peak (versions; steps) | median regret plateau / peak / rising "
-             "| p90 regret plateau / peak | late rise: switched before its plateau; median regret |",
-             "|---" * 9 + "|"]
+             "| p90 regret plateau / peak | late rise: switched before its plateau; median regret "
+             "| episodes per stage, plateau / rising |",
+             "|---" * 10 + "|"]
     for name, summaries in results.items():
         by = {s.family: s for s in summaries}
         plateau, peak, flat, rising, late = by["plateau"], by["peak"], by["flat"], by["rising"], by["late"]
@@ -241,7 +289,8 @@ def format_study(results: dict[str, list[FamilySummary]], cadence: Cadence) -> s
             f"{cell(plateau.median_delay_steps, 0)} / {cell(peak.median_delay_steps, 0)} "
             f"| {plateau.median_regret:.3f} / {peak.median_regret:.3f} / {rising.median_regret:.3f} "
             f"| {plateau.p90_regret:.3f} / {peak.p90_regret:.3f} "
-            f"| {late.early_fraction:.0%}; {late.median_regret:.3f} |")
+            f"| {late.early_fraction:.0%}; {late.median_regret:.3f} "
+            f"| {plateau.mean_episodes:.0f} / {rising.mean_episodes:.0f} |")
     return "\n".join(lines)
 
 
@@ -306,14 +355,14 @@ def main(argv: list[str] | None = None) -> int:
         if value is not None and value < 1:
             raise ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
     own = {"this config": config.controller}
-    rule_sets = alternative_rule_sets(config.controller) if args.compare else own
+    cadence = cadence_of(config, args.episodes, args.steps_per_version)
+    rule_sets = alternative_rule_sets(config.controller, cadence.episodes) if args.compare else own
     if args.replay:
         text = "\n".join(line for run_dir in args.replay for line in replay(Path(run_dir), rule_sets)) + "\n"
         print(text, end="")
         if args.markdown:
             write_atomically(args.markdown, text)
         return 0
-    cadence = cadence_of(config, args.episodes, args.steps_per_version)
     results = study(rule_sets, cadence, args.curves, args.seed, show_progress=True)
     text = format_study(results, cadence) + "\n"
     print(text, end="")

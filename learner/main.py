@@ -142,8 +142,8 @@ def main(argv: list[str] | None = None) -> int:
 
     data = config.data
     recipe = missing_shards(config.env, data.shards, data.demos, data.generate_episodes,
-                            data.stored_points_factor, data.generate_seed, range(
-                                config.eval.seed_base, config.eval.seed_base + config.eval.episodes))
+                            data.stored_points_factor, data.generate_seed,
+                            config.eval.seed_range(config.controller.confirm_episodes))
     if recipe is None:  # shards to train on exist: refuse damaged ones before anything starts
         check_training_shards(config.env, Path(data.shards), verify=True)
     connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)

@@ -6,7 +6,9 @@ Read top to bottom, ``Run.train`` is the whole protocol between the three compon
    ``WeightsVersion`` (checkpoint ``vNNNN.pt`` first, then the evaluator gets them, unless it is backed up:
    then the version is skipped and counted);
 2. finished ``Evaluation``s reach the controller in version order, never out of it: a version waits
-   until every earlier one is observed;
+   until every earlier one is observed; with ``controller.confirm_episodes``, a version on which a
+   plateau or drop would end the stage is first topped up with that many episodes, and the controller
+   observes the pooled evaluation;
 3. the controller's ``Decision`` may switch to stage two (reload the chosen version, scale batch and
    updates) or stop the run; at a stage's step budget the loop waits for the outstanding evaluations,
    since the controller may still switch on them.
@@ -34,8 +36,9 @@ from common.config import ConfigError
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import JsonlAppender, read_jsonl, rewrite_jsonl
 from common.run_files import RunFiles, RunState
+from evaluator.history import evaluations_by_version, with_top_up
 from learner.config import RunConfig
-from learner.controller import Controller, Decision
+from learner.controller import DECIDING_TRIGGERS, Controller, Decision
 from learner.progress import RoundProgress
 
 logger = logging.getLogger("learner")
@@ -47,7 +50,7 @@ class EvaluationService(Protocol):
     total_deaths: int
 
     def submit(self, version: WeightsVersion, weights: dict[str, Any],
-               finished: dict[int, dict[str, Any]] | None = None) -> None: ...
+               finished: dict[int, dict[str, Any]] | None = None, top_up: int = 0) -> None: ...
 
     def poll(self) -> list[Evaluation]: ...
 
@@ -124,6 +127,10 @@ class Run:
         self.rounds_log = JsonlAppender(self.files.train_log)
         self.state = RunState.load(self.files.state) if resume else RunState()
         self._held: dict[int, Evaluation] = {}
+        self._confirming: set[int] = set()
+        """Versions whose top-up the evaluator is playing; each holds back every later version."""
+        self._top_up_played: dict[int, dict[int, dict[str, Any]]] = {}
+        """Per version, the top-up episodes an interrupted session had played."""
         self._loader_wait_exported = 0.0
         self.eval_wait_seconds = 0.0
         self.training_seconds = 0.0
@@ -186,10 +193,11 @@ class Run:
         """After a crash: feed evaluations that finished but were not yet observed, rerun lost ones
         (only the episodes of theirs that had not finished). The episode log keeps only the episodes of
         unfinished evaluations (a finished one has them in ``eval.jsonl``), so it does not grow per run."""
-        finished = {record["version"]: Evaluation.from_dict(record)
-                    for record in read_jsonl(self.files.eval_log)}
+        finished = evaluations_by_version(read_jsonl(self.files.eval_log))
+        logged = {version: {result["seed"] for result in evaluation.results}
+                  for version, evaluation in finished.items()}
         unfinished = [record for record in read_jsonl(self.files.eval_episodes_log)
-                      if record["version"] not in finished]
+                      if record["seed"] not in logged.get(record["version"], ())]
         rewrite_jsonl(self.files.eval_episodes_log, unfinished)
         episodes: dict[int, dict[int, dict[str, Any]]] = {}
         for record in unfinished:
@@ -198,17 +206,21 @@ class Run:
         for version in sorted(self.state.submitted):
             if version in observed:
                 continue
-            if version in finished:
+            if version in finished:  # its episodes still in the log belong to a top-up under way
                 self._held[version] = finished[version]
+                self._top_up_played[version] = episodes.get(version, {})
             elif self.files.version(version).is_file():
-                from common.checkpoint import load_checkpoint
-
-                payload = load_checkpoint(self.files.version(version))
+                payload = self.version_payload(version)
                 kept = episodes.get(version, {})
                 self.evaluator.submit(WeightsVersion(version, payload["step"], payload["stage"]),
                                       self._to_numpy(payload["model"]), finished=kept)
                 logger.info("resubmitted version %d for evaluation (%d of its episodes had finished)",
                             version, len(kept))
+
+    def version_payload(self, version: int) -> dict[str, Any]:
+        from common.checkpoint import load_checkpoint
+
+        return load_checkpoint(self.files.version(version))
 
     def submit_evaluation(self, force: bool = False) -> None:
         """Hand the current weights to the evaluator; while it is backed up, skip the version (and count
@@ -256,23 +268,62 @@ class Run:
     def observe_finished(self) -> None:
         """Feed finished evaluations to the controller in version order and act on its decisions."""
         for evaluation in self.evaluator.poll():
+            if evaluation.is_top_up:
+                self._confirming.discard(evaluation.version)
+                evaluation = with_top_up(self._held[evaluation.version], evaluation)
             self._held[evaluation.version] = evaluation
         observed = self.observed_versions()
         for version in sorted(self._held):
             earlier = [v for v in self.state.submitted if v < version]
             if any(v not in observed and v not in self._held for v in earlier):
                 break
+            if self.awaiting_confirmation(self._held[version]):
+                break
             evaluation = self._held.pop(version)
             decision = self.controller.observe(evaluation.result())
             observed.add(version)
             self.export_evaluation(evaluation, decision)
+            top_up = evaluation.top_up_episodes
+            pooled = f" on {evaluation.episodes - top_up} + {top_up} episodes" if top_up else ""
             self.progress.message(
                 f"[learner] eval v{version} step {evaluation.step} stage {evaluation.stage}: success "
-                f"{evaluation.success_rate:.2f} [{evaluation.ci_low:.2f}, {evaluation.ci_high:.2f}] -> "
-                f"{decision.action}: {decision.reason}")
+                f"{evaluation.success_rate:.2f} [{evaluation.ci_low:.2f}, {evaluation.ci_high:.2f}]{pooled} "
+                f"-> {decision.action}: {decision.reason}")
             if decision.action == "switch_to_stage_two":
                 self.switch_to_stage_two(decision)
         self.prune_checkpoints()
+
+    def awaiting_confirmation(self, evaluation: Evaluation) -> bool:
+        """True while ``evaluation`` waits for its top-up; asks the evaluator for it when a plateau or
+        drop would end the stage on this evaluation and ``controller.confirm_episodes`` is set."""
+        version = evaluation.version
+        if version in self._confirming:
+            return True
+        if evaluation.top_up_episodes or not self.controller.needs_confirmation(evaluation.result()):
+            return False
+        count = self.config.controller.confirm_episodes
+        payload = self.version_payload(version)
+        self.evaluator.submit(WeightsVersion(version, evaluation.step, evaluation.stage),
+                              self._to_numpy(payload["model"]), finished=self._top_up_played.pop(version, {}),
+                              top_up=count)
+        self._confirming.add(version)
+        from common import metrics
+
+        metrics.EVAL_CONFIRMATIONS.inc()
+        self.progress.message(f"[learner] eval v{version} step {evaluation.step} stage {evaluation.stage}: "
+                              f"success {evaluation.success_rate:.2f} would end the stage; confirming it on "
+                              f"{count} more episodes first")
+        return True
+
+    def confirmations(self) -> dict[str, int]:
+        """Versions topped up before the controller observed them, and how many of those the pooled
+        evaluation still ended the stage on."""
+        topped_up = {version for version, evaluation in evaluations_by_version(
+            read_jsonl(self.files.eval_log)).items() if evaluation.top_up_episodes}
+        observed = {record["result"]["version"]: record["decision"]["trigger"]
+                    for record in self.controller.history}
+        asked = topped_up & observed.keys()
+        return {"asked": len(asked), "upheld": sum(observed[v] in DECIDING_TRIGGERS for v in asked)}
 
     def export_evaluation(self, evaluation: Evaluation, decision: Decision) -> None:
         from common import metrics
@@ -406,6 +457,7 @@ class Run:
                              "reason": switch["decision"]["reason"]} if switch else None,
             "evaluations": len(history),
             "skipped_evaluations": self.state.skipped_evals,
+            "confirmations": self.confirmations(),
             "actor_deaths": self.evaluator.total_deaths,
             "loader_wait_seconds": timing["loader_wait_seconds"],
             "eval_handoff_seconds": timing["eval_handoff_seconds"],

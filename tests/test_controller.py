@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -632,6 +633,35 @@ def test_a_log_without_the_window_rebuilds_it_from_the_history(tmp_path):
     log_path.write_text("".join(json.dumps(record) + "\n" for record in records))
     resumed = Controller.resume(driver.controller.config, 256, 500, log_path)
     assert resumed.state_dict()["stage_results"] == driver.controller.state_dict()["stage_results"]
+
+
+def test_preview_decides_as_observe_would_and_changes_nothing(tmp_path):
+    log_path = tmp_path / "controller.jsonl"
+    controller = trend_driver(log_path=log_path, confirm_episodes=50).controller
+    Driver(controller).feed(20, 40, 60, 80, 80, 80, 80)
+    before = controller.state_dict()
+    flat = EvalResult(version=8, step=8 * STEPS_PER_EVAL, stage=1, successes=80, episodes=100)
+    preview = controller.preview(flat)
+    assert preview.trigger is Trigger.PLATEAU and controller.needs_confirmation(flat)
+    assert controller.state_dict() == before and len(read_jsonl(log_path)) == 7
+    assert controller.observe(flat) == preview
+
+
+def test_only_a_plateau_or_drop_asks_for_confirming_episodes():
+    rising = EvalResult(version=8, step=8 * STEPS_PER_EVAL, stage=1, successes=95, episodes=100)
+    controller = trend_driver(confirm_episodes=50).controller
+    Driver(controller).feed(20, 30, 40, 50, 60, 70, 80)
+    assert not controller.needs_confirmation(rising)
+    at_budget = trend_driver(confirm_episodes=50, stage_one_max_steps=8 * STEPS_PER_EVAL).controller
+    Driver(at_budget).feed(20, 40, 60, 80, 80, 80, 80)
+    flat = dataclasses.replace(rising, successes=80)
+    assert at_budget.preview(flat).trigger is Trigger.STEP_BUDGET and not at_budget.needs_confirmation(flat)
+    deciding_at_once = trend_driver().controller
+    Driver(deciding_at_once).feed(20, 40, 60, 80, 80, 80, 80)
+    assert deciding_at_once.preview(flat).trigger is Trigger.PLATEAU
+    assert not deciding_at_once.needs_confirmation(flat)
+    with pytest.raises(ValueError, match="confirm_episodes must be >= 0"):
+        ControllerConfig(confirm_episodes=-1)
 
 
 def test_unknown_rule_and_short_window_are_refused():

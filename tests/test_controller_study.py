@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -61,6 +62,23 @@ def test_a_success_floor_keeps_late_risers_from_switching_on_their_floor():
     late = {name: next(s for s in summaries if s.family == "late")
             for name, summaries in study(rules, cadence, 60, seed=0).items()}
     assert late["0.0"].early_fraction > 0.2 and late["0.3"].early_fraction < late["0.0"].early_fraction / 2
+
+
+def test_confirming_on_a_top_up_cuts_false_switches_for_a_tenth_more_episodes():
+    """At the CPU canary's 20 episodes per version: 20 more episodes of a version on which the trend
+    rule would switch turn away about a quarter of the false switches on rising curves, keep nearly
+    every plateau and peak, and cost about a tenth more evaluation."""
+    at_once = ControllerConfig(rule="trend", window=8, min_rise=0.14)
+    rules = {"at once": at_once, "confirmed": dataclasses.replace(at_once, confirm_episodes=20)}
+    results = {name: {s.family: s for s in summaries}
+               for name, summaries in study(rules, Cadence(20, 400, 5600), 100, seed=0).items()}
+    once, confirmed = results["at once"], results["confirmed"]
+    assert confirmed["rising"].decided_fraction <= once["rising"].decided_fraction - 0.04
+    for family in ("plateau", "peak"):
+        assert confirmed[family].decided_fraction >= once[family].decided_fraction - 0.05
+    for family in ("plateau", "rising"):
+        assert once[family].mean_episodes < confirmed[family].mean_episodes < 1.2 * once[family].mean_episodes
+    assert once["plateau"].mean_episodes <= 20 * 14  # at most every version of the budget
 
 
 def test_the_study_is_reproducible_and_writes_its_json(tmp_path, capsys):

@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 
 from actors.env_actor import state_dict_to_numpy
-from common.contracts import PolicySpec, WeightsVersion
+from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import read_jsonl
 from common.policy import PolicyConfig, build_policy
+from evaluator.history import evaluations_by_version, with_top_up
 from evaluator.service import EvalConfig, Evaluator, EvaluatorError
 
 PICKCUBE_STATE_DIM = 27  # qpos 9, qvel 9, base, tcp and goal positions 3 each
@@ -40,16 +41,22 @@ def test_every_seed_once_per_version_and_history_written(ray_cluster, tmp_path):
         evaluator.submit(WeightsVersion(1, 10, 1), weights)
         evaluator.submit(WeightsVersion(2, 20, 1), weights)
         summaries = {summary.version: summary for summary in evaluator.wait(timeout=300)}
+        evaluator.submit(WeightsVersion(2, 20, 1), weights, top_up=3)  # a confirmation of version 2
+        (top_up,) = evaluator.wait(timeout=300)
     finally:
         evaluator.close()
     assert set(summaries) == {1, 2}
     for summary in summaries.values():
-        assert seeds_of(summary) == [50, 51, 52, 53]
+        assert seeds_of(summary) == [50, 51, 52, 53] and not summary.is_top_up
         assert all(result["steps"] == 3 for result in summary.results)
         assert 0.0 <= summary.ci_low <= summary.success_rate <= summary.ci_high <= 1.0
+    assert top_up.is_top_up and seeds_of(top_up) == [54, 55, 56] and top_up.version == 2
     history = read_jsonl(tmp_path / "eval.jsonl")
-    assert sorted(record["version"] for record in history) == [0, 1, 2]
+    assert sorted(record["version"] for record in history) == [0, 1, 2, 2]
     assert json.loads((tmp_path / "eval.jsonl").read_text().splitlines()[0])["episodes"] == 4
+    pooled = evaluations_by_version(history[1:])  # the earlier session's stub is not a full record
+    assert seeds_of(pooled[2]) == list(range(50, 57)) and pooled[2].top_up_episodes == 3
+    assert seeds_of(pooled[1]) == [50, 51, 52, 53] and pooled[1].top_up_episodes == 0
 
 
 def kill_an_actor_mid_evaluation(evaluator, ray):
@@ -268,3 +275,25 @@ def test_an_env_worker_acts_with_a_fresh_temporal_ensemble_each_episode():
     alone = [policy.act_on(observation) for observation in log.observations[:6]]
     np.testing.assert_allclose(log.actions[0], alone[0], rtol=1e-5, atol=1e-6)
     assert not np.allclose(log.actions[3], alone[3], atol=1e-3)
+
+
+def scripted_evaluation(version: int, seeds: range, successes: int, top_up: bool = False) -> Evaluation:
+    results = [{"seed": seed, "success": seed - seeds.start < successes} for seed in seeds]
+    return Evaluation(version=version, step=10 * version, stage=1, successes=successes, episodes=len(seeds),
+                      success_rate=successes / len(seeds), ci_low=0.0, ci_high=1.0, wall_seconds=2.0,
+                      episodes_per_second=len(seeds) / 2.0, actor_deaths=0, results=results,
+                      top_up_episodes=len(seeds) if top_up else 0)
+
+
+def test_a_top_up_pools_into_its_own_version_once_and_an_orphan_is_left_out():
+    first, second = scripted_evaluation(1, range(4), 1), scripted_evaluation(2, range(4), 2)
+    top_up = scripted_evaluation(2, range(4, 8), 4, top_up=True)
+    orphan = scripted_evaluation(3, range(4, 8), 1, top_up=True)
+    pooled = evaluations_by_version([e.to_dict() for e in (first, top_up, second, orphan)])
+    assert sorted(pooled) == [1, 2] and pooled[1] == first
+    assert (pooled[2].successes, pooled[2].episodes, pooled[2].top_up_episodes) == (6, 8, 4)
+    assert [r["seed"] for r in pooled[2].results] == list(range(8)) and pooled[2].episodes_per_second == 2.0
+    with pytest.raises(ValueError, match="one top-up per evaluation"):
+        with_top_up(pooled[2], top_up)
+    with pytest.raises(ValueError, match="cannot extend version 1"):
+        with_top_up(first, top_up)

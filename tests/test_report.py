@@ -159,6 +159,24 @@ def test_report_files_have_the_expected_size_and_eval_numbers(run_dir, tmp_path)
     assert f"stage switch: at step {STAGE_TWO_START} (by plateau); stop: by step budget" in text
 
 
+def test_a_confirmed_version_is_one_evaluation_of_its_pooled_episodes(run_dir, tmp_path):
+    """The switching version was topped up with 10 more episodes (8 successes) before the decision."""
+    top_up = eval_record(SWITCH_VERSION, 1, SUCCESSES[SWITCH_VERSION - 1][1], 8)
+    top_up["top_up_episodes"] = EPISODES
+    for offset, result in enumerate(top_up["results"]):
+        result["seed"] = 100_000 + EPISODES + offset
+    with open(RunFiles(run_dir).eval_log, "a") as handle:
+        handle.write(json.dumps(top_up) + "\n")
+    run = report.RunRecords.load(run_dir)
+    assert [record["version"] for record in run.evaluations] == list(range(1, len(SUCCESSES) + 1))
+    pooled = run.evaluations[SWITCH_VERSION - 1]
+    assert (pooled["successes"], pooled["episodes"], pooled["top_up_episodes"]) == (12, 20, 10)
+    assert (pooled["ci_low"], pooled["ci_high"]) == pytest.approx(wilson_interval(12, 20))
+    rows = markdown_rows(report.write_report(run_dir, tmp_path / "out")["markdown"].read_text(),
+                         EVALUATION_ROWS)
+    assert rows[SWITCH_VERSION - 1][3] == "12/20 (10 + 10 to confirm)"
+
+
 def test_unfinished_run_is_reported_from_its_logs(run_dir, tmp_path):
     (RunFiles(run_dir).summary).unlink()
     with open(RunFiles(run_dir).eval_log, "a") as handle:

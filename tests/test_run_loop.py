@@ -19,6 +19,7 @@ from common.contracts import EpisodeResult, Evaluation, Trigger, WeightsVersion
 from common.data.source import InMemoryBatchSource
 from common.jsonl import JsonlAppender, read_jsonl
 from common.run_files import RunFiles, RunState
+from evaluator.history import evaluations_by_version
 from learner.config import load_run_config
 from learner.run import Run
 
@@ -28,13 +29,18 @@ EPISODES = 3
 
 class ScriptedEvaluator:
     """Evaluates nothing: each submitted version succeeds on ``successes(version)`` of ``EPISODES``
-    episodes. Versions finish only when ``release`` says so (all at once, by default), and finished
-    ones are written to eval.jsonl as the real evaluator does."""
+    episodes, a top-up of n episodes on ``top_up_successes(version)`` of them. Versions finish only when
+    ``release`` says so (all at once, by default), and finished ones are written to eval.jsonl as the
+    real evaluator does."""
 
-    def __init__(self, files: RunFiles, successes=lambda version: 1, hold=False):
+    def __init__(self, files: RunFiles, successes=lambda version: 1, hold=False,
+                 top_up_successes=lambda version: 0):
         self.files = files
         self.successes = successes
+        self.top_up_successes = top_up_successes
         self.hold = hold
+        self.top_ups: list[tuple[int, int]] = []  # (version, episodes) of each top-up asked for
+        self.top_up_size: dict[int, int] = {}
         self.submitted: list[WeightsVersion] = []
         self.finished_before: dict[int, dict] = {}  # per version: the episodes a resumed run passed on
         self.weights: list[dict[str, np.ndarray]] = []
@@ -43,10 +49,15 @@ class ScriptedEvaluator:
         self.total_deaths = 0
         self.history = JsonlAppender(files.eval_log)
 
-    def submit(self, version: WeightsVersion, weights, finished=None) -> None:
+    def submit(self, version: WeightsVersion, weights, finished=None, top_up=0) -> None:
         assert isinstance(weights["head.action_low"], np.ndarray)
+        assert version.version not in self.pending
         self.finished_before[version.version] = dict(finished or {})
-        self.submitted.append(version)
+        if top_up:
+            self.top_ups.append((version.version, top_up))
+            self.top_up_size[version.version] = top_up
+        else:
+            self.submitted.append(version)
         self.weights.append(weights)
         self.pending[version.version] = version
         if not self.hold:
@@ -59,14 +70,17 @@ class ScriptedEvaluator:
         done = []
         for number in self.ready:
             version = self.pending.pop(number)
-            successes = self.successes(number)
+            top_up = self.top_up_size.pop(number, 0)
+            successes = self.top_up_successes(number) if top_up else self.successes(number)
+            seeds = range(EPISODES, EPISODES + top_up) if top_up else range(EPISODES)
             evaluation = Evaluation(
                 version=number, step=version.step, stage=version.stage, successes=successes,
-                episodes=EPISODES, success_rate=successes / EPISODES, ci_low=0.0, ci_high=1.0,
+                episodes=len(seeds), success_rate=successes / len(seeds), ci_low=0.0, ci_high=1.0,
                 wall_seconds=1.0, episodes_per_second=3.0, actor_deaths=0,
-                results=[EpisodeResult(seed=seed, success=seed < successes, steps=5,
+                results=[EpisodeResult(seed=seed, success=seed - seeds.start < successes, steps=5,
                                        episode_return=float(number), wall_seconds=0.3,
-                                       version=number).to_dict() for seed in range(EPISODES)])
+                                       version=number).to_dict() for seed in seeds],
+                top_up_episodes=len(seeds) if top_up else 0)
             self.history.append(evaluation.to_dict())
             done.append(evaluation)
         self.ready = []
@@ -160,8 +174,8 @@ class ReleasingEvaluator(ScriptedEvaluator):
         super().__init__(files, hold=True, **options)
         self.polls_left, self.polls = {}, polls
 
-    def submit(self, version: WeightsVersion, weights, finished=None) -> None:
-        super().submit(version, weights, finished)
+    def submit(self, version: WeightsVersion, weights, finished=None, top_up=0) -> None:
+        super().submit(version, weights, finished, top_up)
         self.polls_left[version.version] = self.polls
 
     def poll(self) -> list[Evaluation]:
@@ -260,6 +274,76 @@ def test_resume_feeds_finished_evaluations_and_resubmits_lost_ones(tmp_path):
     assert resumed.state.sessions == 2
     assert read_jsonl(resumed.files.eval_episodes_log) == [  # version 1's episode is in eval.jsonl: dropped
         {"version": 2, "seed": 1, "result": {"seed": 1, "success": True}}]
+
+
+# A two-evaluation window judged without error bars: equal rates are a plateau, a rise of 0.1 is not.
+DECIDES_AT_TWO = ("controller.rule=trend", "controller.window=2", "controller.min_evals=2",
+                  "controller.trend_z=0", "controller.min_rise=0.1",
+                  f"controller.confirm_episodes={EPISODES}")
+
+
+def evaluate_versions(run: Run, evaluator: ScriptedEvaluator, count: int) -> None:
+    for _ in range(count):
+        run.trainer.train_round()
+        run.submit_evaluation(force=True)
+    evaluator.release(*range(1, count + 1))
+    run.observe_finished()
+
+
+def test_a_plateau_is_confirmed_on_the_top_up_before_the_switch(tmp_path):
+    run, evaluator = start(tmp_path, config_with(*DECIDES_AT_TWO, "run.max_steps=100"), hold=True,
+                           top_up_successes=lambda version: 1)
+    evaluate_versions(run, evaluator, 3)
+    assert observed(run) == [1]  # version 2 would end the stage: it waits for its top-up, 3 behind it
+    assert evaluator.top_ups == [(2, EPISODES)] and run.files.version(2).is_file()
+    run.observe_finished()
+    assert evaluator.top_ups == [(2, EPISODES)]  # asked for once
+    evaluator.release(2)
+    run.observe_finished()
+    assert observed(run) == [1, 2, 3]
+    switch = run.controller.history[1]
+    assert switch["decision"]["action"] == "switch_to_stage_two"
+    assert switch["decision"]["trigger"] == Trigger.PLATEAU
+    assert (switch["result"]["successes"], switch["result"]["episodes"]) == (2, 2 * EPISODES)
+    assert run.finish()["confirmations"] == {"asked": 1, "upheld": 1}
+    run.close()
+    pooled = evaluations_by_version(read_jsonl(run.files.eval_log))
+    assert [r["seed"] for r in pooled[2].results] == list(range(2 * EPISODES))
+    assert pooled[2].top_up_episodes == EPISODES and pooled[3].top_up_episodes == 0
+
+
+def test_a_top_up_that_shows_a_rise_overturns_the_plateau(tmp_path):
+    run, evaluator = start(tmp_path, config_with(*DECIDES_AT_TWO), hold=True,
+                           top_up_successes=lambda version: EPISODES)
+    evaluate_versions(run, evaluator, 3)
+    evaluator.release(2)
+    run.observe_finished()
+    decision = run.controller.history[1]["decision"]
+    assert decision["action"] == "continue" and run.controller.stage == 1
+    assert evaluator.top_ups == [(2, EPISODES), (3, EPISODES)]  # 3 (1/3 after 4/6) now looks like a drop
+    assert run.confirmations() == {"asked": 1, "upheld": 0}
+    run.close()
+
+
+def test_resume_asks_again_for_a_top_up_a_kill_interrupted_keeping_its_played_episodes(tmp_path):
+    run, evaluator = start(tmp_path, config_with(*DECIDES_AT_TWO), hold=True)
+    evaluate_versions(run, evaluator, 2)
+    assert evaluator.top_ups == [(2, EPISODES)]
+    JsonlAppender(run.files.eval_episodes_log).append(
+        {"version": 2, "seed": EPISODES, "result": {"seed": EPISODES, "success": True}})
+    run.trainer.save(run.files.latest)
+    run.save_state()
+    run.close()
+
+    resumed, evaluator = start(tmp_path, config_with(*DECIDES_AT_TWO), resume=True, hold=True)
+    resumed.drop_rounds_after_checkpoint()
+    resumed.resubmit_unfinished()
+    assert evaluator.submitted == []  # both evaluations are in eval.jsonl
+    resumed.observe_finished()
+    assert evaluator.top_ups == [(2, EPISODES)]
+    assert evaluator.finished_before[2] == {EPISODES: {"seed": EPISODES, "success": True}}
+    assert observed(resumed) == [1]
+    resumed.close()
 
 
 def test_resume_redoes_a_switch_that_a_kill_interrupted(tmp_path):

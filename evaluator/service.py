@@ -36,13 +36,24 @@ class EvalConfig:
     """The ``[eval]`` table."""
 
     episodes: int = 10
+    """Evaluation episodes per weights version, on the same seeds (seed_base ...) for every version."""
     eval_every: int = 1
+    """Training rounds between weights versions handed to the evaluator."""
     num_actors: int = 2
+    """Env actors that run evaluation episodes (each hosts one simulator)."""
     actor_num_cpus: float = 1.0
+    """CPUs Ray reserves for each env actor."""
     actor_num_gpus: float = 0.0
+    """GPUs (or fractions) Ray reserves for each env actor; 0 on a CPU-only cluster."""
     max_actor_restarts: int = 3
+    """Deaths of env actors on one seed before the evaluation fails with an error (each death restarts the
+    actor and reruns the seed)."""
     seed_base: int = 100_000
+    """First evaluation seed: version episodes play seeds seed_base to seed_base + episodes - 1, confirmations
+    the next controller.confirm_episodes; demo seeds must stay out of this range."""
     max_episode_steps: int | None = None
+    """Steps after which an evaluation episode is cut and counts as a failure (unset: the task's own
+    limit)."""
     max_actors: int | None = None
     """Grow the pool up to this many actors while the cluster has room (None: stay at num_actors)."""
     episode_time_limit_s: float = DEFAULT_TIME_LIMIT_S

@@ -26,7 +26,8 @@ from common.atomic import write_atomically
 from common.cli import USER_ERRORS, run_cli
 from common.config import ConfigError, apply_overrides, from_dict
 from common.run_files import RunFiles
-from learner.config import RunConfig, describe_keys, load_run_config, unreachable_decisions
+from learner.config import RunConfig, load_run_config, unreachable_decisions
+from learner.config_reference import describe_keys
 
 logger = logging.getLogger("learner")
 RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
@@ -54,7 +55,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "scripted demos generated if absent, GP2E with two-stage fine-tuning, about half an hour on 2\n"
         "quiet cores.\n"
         "Presets for the paper's methods and tasks are in configs/.\n\n"
-        "Config keys (TOML tables; set any of them with --set section.key=value):\n" + describe_keys(),
+        "Config keys (TOML tables; set any of them with --set section.key=value), with their defaults;\n"
+        "docs/config.md says what each does in full:\n" + describe_keys(),
     )
     parser.add_argument("--config", action="append", default=[], metavar="FILE.toml",
                         help="TOML config; repeat to layer files, e.g. a task preset then a method preset "

@@ -65,27 +65,37 @@ class TrainerConfig:
     """The ``[trainer]`` table of a method preset."""
 
     lr: float = 3e-4
+    """Adam learning rate (stage two keeps it)."""
     batch_size: int = 256
+    """Training samples per gradient step in stage one (stage two: times controller.batch_scale); with
+    data_parallel.workers, the global batch."""
     updates_per_round: int = 500
+    """Gradient steps per training round (stage two: times controller.updates_scale); a round is the unit of
+    eval.eval_every."""
     validation_batch_size: int = 256
-    # bfloat16 autocast (no loss scaling needed): "auto" turns it on where the hardware has bf16 matrix
-    # units (see bf16_is_fast), true or false force it.
+    """Samples per batch of the validation loss computed after each round."""
     amp: Literal["auto", True, False] = "auto"
-    # Weight of the gripper's action dimension in the training loss (1: plain MSE).
+    """bfloat16 autocast (no loss scaling needed): "auto" turns it on where the hardware has bf16 matrix units
+    (see bf16_is_fast), true or false force it."""
     gripper_loss_weight: float = 1.0
-    # "cosine": the learning rate decays from lr to lr * lr_min_fraction over lr_decay_steps, then stays.
+    """Weight of the gripper's action dimension in the training loss (1: plain MSE)."""
     lr_schedule: Literal["constant", "cosine"] = "constant"
+    """How the learning rate moves: "constant", or "cosine" (it decays from lr to lr * lr_min_fraction over
+    lr_decay_steps, then stays)."""
     lr_decay_steps: int = 10000
+    """With lr_schedule = "cosine": gradient steps over which the learning rate decays."""
     lr_min_fraction: float = 0.05
-    # Exponential moving average of the weights, deployed in their place (0: off). The decay ramps up
-    # as min(ema_decay, (1 + step) / (10 + step)), so the early average follows the fast-moving weights.
+    """With lr_schedule = "cosine": the learning rate it decays to, as a fraction of lr."""
     ema_decay: float = 0.0
-    # torch.compile the training forward; meant for GPUs, off by default.
+    """Exponential moving average of the weights, deployed in their place (0: off). The decay ramps up as
+    min(ema_decay, (1 + step) / (10 + step)), so the early average follows the fast-moving weights."""
     compile: bool = False
-    # torch.use_deterministic_algorithms (warn-only, so a GPU op without a deterministic kernel still runs).
+    """torch.compile the training forward; meant for GPUs, off by default."""
     deterministic: bool = True
-    # On CPU, keep freed activation memory in the process for the next step (see keep_host_memory).
+    """torch.use_deterministic_algorithms (warn-only, so a GPU op without a deterministic kernel still
+    runs)."""
     keep_host_memory: bool = True
+    """On CPU, keep freed activation memory in the process for the next step (see keep_host_memory)."""
 
     def __post_init__(self) -> None:
         if not self.lr > 0 or not math.isfinite(self.lr):

@@ -95,6 +95,8 @@ def test_help_explains_every_config_key():
     for key in ("run.max_steps", "trainer.batch_size", "controller.patience", "eval.num_actors",
                 "env.task", "data.shards", "policy.backbone", "--resume", "--set", "--address"):
         assert key in result.stdout
+    assert "docs/config.md" in result.stdout
+    assert "  trainer.batch_size = 64: Training samples per gradient step in stage one" in result.stdout
 
 
 @pytest.mark.slow

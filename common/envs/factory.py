@@ -34,16 +34,30 @@ class EnvConfig:
     """Everything that decides what an env produces; stored with demos, shards and checkpoints."""
 
     task: str = CANARY_TASK
+    """ManiSkill2 task: one of the six soft-body tasks (Fill-v0, Hang-v0, Excavate-v0, Pour-v0, Pinch-v0,
+    Write-v0) or the canary PickCube-v0."""
     control_mode: str = "pd_joint_delta_pos"
+    """ManiSkill2 controller the policy's actions drive (the baseline's pd_joint_delta_pos: joint position
+    deltas)."""
     obs_mode: str = "pointcloud"
+    """ManiSkill2 observation mode; the policies read point clouds."""
     sim_device: str = "auto"
+    """Where the simulator runs: "cuda" (ManiSkill2's own GPU path), "cpu" (this project's CPU path for the
+    soft-body tasks) or "auto" (cuda when there is a GPU)."""
     n_points: int = 1200
+    """Points per observation cloud, after downsampling (the paper's 1,200 by default; the quickstart 256)."""
     obs_frame: ObsFrame = "ee"
+    """Frame of the clouds and positions the policy sees: "ee" (the end effector's, the baseline's), "base"
+    (the robot base's) or "world"."""
     include_goal_image: bool = False
-    # Points marking the goal position, appended to the cloud on GOAL_POSITION_TASKS (ignored elsewhere).
+    """Append the task's goal image (Pinch-v0, Write-v0) to the state vector, scaled to [0, 1]."""
     goal_points: int = 0
+    """Points marking the goal position, appended to the cloud with rgb -1 on tasks whose cameras do not see
+    the goal (GOAL_POSITION_TASKS: PickCube-v0; ignored elsewhere)."""
     level_dir: str | None = None
+    """Directory of Pinch-v0 and Write-v0 level files (unset: ManiSkill2's downloaded assets)."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments for gymnasium.make of the task, as a TOML table."""
 
     def __post_init__(self):
         check_task(self.task)

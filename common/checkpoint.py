@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from common.atomic import write_atomically
-from common.contracts import PolicySpec, UserError
+from common.contracts import PolicySpec
+from common.errors import UserError
 from common.policy import Policy
 from common.run_files import RunFiles
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from common.contracts import UserError
+from common.errors import UserError
 
 USER_ERRORS: tuple[type[Exception], ...] = (UserError, FileNotFoundError)
 USAGE_EXIT_CODE = 2

@@ -17,10 +17,6 @@ if TYPE_CHECKING:
     from common.policy import Policy
 
 
-class UserError(Exception):
-    """A problem the user can fix (a bad flag, config value, file): CLIs print its one line and exit 2."""
-
-
 class Trigger(enum.StrEnum):
     """Why the controller ended a stage (or ``NONE``): the metrics label and the log field."""
 

@@ -8,9 +8,12 @@ through ``ray.util.metrics``, which Ray's own metrics endpoint serves; Ray prefi
 
 from __future__ import annotations
 
+import logging
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 PREFIX = "gp2e"
+logger = logging.getLogger(__name__)
 REGISTRY = CollectorRegistry(auto_describe=True)
 
 
@@ -58,6 +61,19 @@ def serve(host: str, port: int) -> int:
     """Start the learner's /metrics endpoint; returns the bound port (``port=0`` picks a free one)."""
     server, _thread = start_http_server(port, addr=host, registry=REGISTRY)
     return server.server_port
+
+
+def start_endpoint(host: str, port: int, who: str = "") -> str:
+    """Serve /metrics on ``port``, or on a free one when it is taken (another run), say where, and
+    return the URL. ``who`` names the process in the line (e.g. " (rank 0)")."""
+    try:
+        bound = serve(host, port)
+    except OSError:
+        bound = serve(host, 0)
+        logger.warning("metrics port %d is busy; serving on %d instead", port, bound)
+    url = f"http://{host}:{bound}/metrics"
+    print(f"[learner] metrics{who}: {url}", flush=True)
+    return url
 
 
 class ActorMetrics:

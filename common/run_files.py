@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from common.atomic import write_atomically
-from common.contracts import UserError
+from common.errors import UserError
 
 
 class RunDirError(UserError):

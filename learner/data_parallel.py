@@ -169,7 +169,7 @@ def _watch_stop_requests(stop_request, run, finished: threading.Event) -> None:
 
 
 def _lead(config: RunConfig, setup: dict[str, Any], channel: CommandChannel, device: str) -> None:
-    from learner.main import start_metrics_endpoint
+    from common import metrics
     from learner.run import Run, new_or_resumed_trainer
 
     run_dir = Path(setup["run_dir"])
@@ -181,8 +181,7 @@ def _lead(config: RunConfig, setup: dict[str, Any], channel: CommandChannel, dev
 
     run = Run(config, run_dir, resume, trainer_factory=leader, device=device)
     if config.metrics.enabled:
-        run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
-        print(f"[learner] metrics (rank 0): {run.metrics_endpoint}", flush=True)
+        run.metrics_endpoint = metrics.start_endpoint(config.metrics.host, config.metrics.port, " (rank 0)")
     finished = threading.Event()
     watcher = threading.Thread(target=_watch_stop_requests, args=(setup["stop_request"], run, finished),
                                name="stop-requests", daemon=True)

@@ -29,21 +29,8 @@ from common.run_files import RunFiles
 from learner.config import RunConfig, load_run_config, unreachable_decisions
 from learner.config_reference import describe_keys
 
-logger = logging.getLogger("learner")
 RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
                   "eval.num_actors", "eval.max_actors", "eval.episode_time_limit_s", "data_parallel.workers")
-
-
-def start_metrics_endpoint(host: str, port: int) -> str:
-    """Serve /metrics; if ``port`` is taken (another run), use a free one and say so."""
-    from common import metrics
-
-    try:
-        bound = metrics.serve(host, port)
-    except OSError:
-        bound = metrics.serve(host, 0)
-        logger.warning("metrics port %d is busy; serving on %d instead", port, bound)
-    return f"http://{host}:{bound}/metrics"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -110,8 +97,9 @@ def train_here(config: RunConfig, run_dir: Path, resume: bool, created: bool) ->
             shutil.rmtree(run_dir, ignore_errors=True)
         raise
     if config.metrics.enabled:
-        run.metrics_endpoint = start_metrics_endpoint(config.metrics.host, config.metrics.port)
-        print(f"[learner] metrics: {run.metrics_endpoint}", flush=True)
+        from common import metrics
+
+        run.metrics_endpoint = metrics.start_endpoint(config.metrics.host, config.metrics.port)
     print(f"[learner] run directory: {run_dir}", flush=True)
     print(f"[learner] training on {run.trainer.device} in {run.trainer.precision} "
           f"(trainer.amp = {config.trainer.amp!r})", flush=True)

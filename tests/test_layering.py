@@ -45,11 +45,11 @@ def test_every_error_a_user_can_fix_is_a_user_error_and_one_line_with_exit_code_
     from actors.pool import WorkerStartError
     from common.cli import USAGE_EXIT_CODE, run_cli
     from common.config import ConfigError
-    from common.contracts import UserError
     from common.data.demos import DemoError
     from common.data.shards import ShardError
     from common.envs.cpu_path import CpuPathError
     from common.envs.errors import EnvError
+    from common.errors import UserError
     from common.jsonl import JsonlError
     from common.run_files import RunDirError
 

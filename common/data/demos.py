@@ -24,7 +24,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from common.contracts import UserError
+from common.errors import UserError
 
 _GROUP_PREFIX = "traj_"
 _STATE_ROWS_PER_READ = 64  # bounds memory while checking large env_states datasets

@@ -39,7 +39,7 @@ import numpy as np
 import zstandard
 
 from common.atomic import sweep_temp_files, write_atomically
-from common.contracts import UserError
+from common.errors import UserError
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMA_VERSIONS = (1, 2)

@@ -1,6 +1,6 @@
 """Errors a user can act on: each message says what to run or change."""
 
-from common.contracts import UserError
+from common.errors import UserError
 
 
 class EnvError(UserError, RuntimeError):

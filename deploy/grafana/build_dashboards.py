@@ -186,8 +186,11 @@ def evaluation_dashboard() -> dict:
                     [Query(f"{series(metrics.WEIGHTS_VERSION)} - {series(metrics.EVAL_VERSION)}", "lag")],
                     kind="stat", width=6, height=5)
     decisions_total = series(metrics.CONTROLLER_DECISIONS, "_total")
-    decisions = PanelSpec("Controller decisions", "Decisions of the stage controller by action and trigger.",
-                          [Query(f"sum by (action, reason) ({decisions_total})", "{{action}} ({{reason}})")],
+    decisions = PanelSpec("Controller decisions",
+                          "Decisions of the stage controller by action and trigger, and the top-ups asked for to "
+                          "confirm a plateau or drop (controller.confirm_episodes).",
+                          [Query(f"sum by (action, reason) ({decisions_total})", "{{action}} ({{reason}})"),
+                           Query(series(metrics.EVAL_CONFIRMATIONS, "_total"), "confirmations asked (top-ups)")],
                           steps=True)
     throughput = PanelSpec("Evaluation episodes per second",
                            "Throughput of the latest evaluation, and the finished-episode rate.",

@@ -211,8 +211,10 @@ def study(rule_sets: dict[str, ControllerConfig], cadence: Cadence, curves_per_f
           seed: int, show_progress: bool = False) -> dict[str, list[FamilySummary]]:
     """Every rule set on the same curves and draws: per rule set, one summary per family."""
     rng = random.Random(seed)
-    curves = [draw_curve(family, cadence, rng) for family in FAMILIES for _ in range(curves_per_family)]
-    drawn = [(curve, draw_successes(curve, cadence.episodes, rng)) for curve in curves]
+    drawn = [(curve, draw_successes(curve, cadence.episodes, rng))
+             for family in FAMILIES for curve in (draw_curve(family, cadence, rng)
+                                                  for _ in range(curves_per_family))]
+    curves = [curve for curve, _ in drawn]
     most_confirming = max(config.confirm_episodes for config in rule_sets.values())
     top_up_rng = random.Random(seed + 1)  # apart, so that the draws above do not depend on the rule sets
     top_ups = [draw_top_ups(curve, most_confirming, top_up_rng) if most_confirming else ()

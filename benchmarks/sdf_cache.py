@@ -2,7 +2,7 @@
 
 ManiSkill2 builds a task's SDF cache the first time an env of the task is made on a machine, with a
 ``multiprocessing.Pool(8)`` that forks the process; forked from a Ray actor it hung, so the CPU and GPU
-paths build it in-process (``common.envs.cpu_path``). Each build here runs in a fresh plain process on an
+paths build it in-process (``common.envs.sdf_cache``). Each build here runs in a fresh plain process on an
 empty cache folder, where forking is safe: the build time is env creation on the empty cache minus env
 creation on the cache just built. The two ways alternate, ``--rounds`` times each, the fastest of each
 counts (the machine is shared with other work), and their ratio is printed. It prints, it does not assert.
@@ -27,13 +27,13 @@ def build_seconds(task: str, way: str) -> float:
     """In this process: the SDF build's share of making ``task``'s env, built ``way``."""
     from mani_skill2.envs.mpm.base_env import MPMBaseEnv
 
-    from common.envs import EnvConfig, cpu_path, make_env
+    from common.envs import EnvConfig, make_env, sdf_cache, sim_device
 
-    cpu_path.activate("cpu")
+    sim_device.activate("cpu")
     if way == "forked":
         MPMBaseEnv._setup_mpm_bodies = MPMBaseEnv._setup_mpm_bodies.__wrapped__
     with tempfile.TemporaryDirectory(prefix="sdf-bench-") as scratch:
-        cpu_path.sdf_cache_dir = lambda: Path(scratch)
+        sdf_cache.sdf_cache_dir = lambda: Path(scratch)
         times = []
         for _ in range(2):
             started = time.perf_counter()

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.envs import TASKS, EnvConfig, EnvError, cpu_path, make_env
+from common.envs import TASKS, EnvConfig, EnvError, cpu_path, make_env, sdf_cache, sim_device, warp_bundle
 from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
 
 REPO = Path(__file__).resolve().parents[1]
@@ -127,10 +127,10 @@ def test_unknown_task_lists_the_valid_ids():
 
 
 def test_cuda_without_a_gpu_is_refused(monkeypatch):
-    monkeypatch.setattr(cpu_path, "cuda_available", lambda: False)
+    monkeypatch.setattr(sim_device, "cuda_available", lambda: False)
     with pytest.raises(EnvError, match="no CUDA GPU"):
-        cpu_path.resolve_sim_device("cuda")
-    assert cpu_path.resolve_sim_device("auto") == "cpu"
+        sim_device.resolve_sim_device("cuda")
+    assert sim_device.resolve_sim_device("auto") == "cpu"
 
 
 def test_missing_level_assets_give_the_download_command(tmp_path):
@@ -161,7 +161,7 @@ def test_cli_without_vulkan_names_the_setup_command():
 def test_native_patches_fix_the_cpu_interpolation_and_leave_the_install_alone(tmp_path):
     import shutil
 
-    installed = cpu_path._installed_warp_dir() / "native"
+    installed = warp_bundle.installed_warp_dir() / "native"
     shutil.copytree(installed, tmp_path / "native")
     cpu_path._patch_native_sources(tmp_path / "native")
     patched = (tmp_path / "native" / "dense_volume.h").read_text()
@@ -192,7 +192,7 @@ def test_kernel_builds_run_one_at_a_time_and_a_loaded_module_skips_the_lock(tmp_
             building.remove(self)
             return True
 
-    cpu_path._serialise_kernel_builds(FakeModule, tmp_path)
+    warp_bundle.serialise_kernel_builds(FakeModule, tmp_path)
     threads = [threading.Thread(target=FakeModule().load, args=("cpu",)) for _ in range(3)]
     for thread in threads:
         thread.start()
@@ -206,23 +206,24 @@ def test_sdf_volumes_round_trip_through_npz_and_refuse_what_would_need_pickle(tm
     volume = {"sdf": np.arange(24, dtype=np.float32).reshape(2, 3, 4), "normal": np.ones((2, 3, 4, 3)),
               "position": np.array([0.1, 0.2, 0.3]), "scale": np.full(3, 0.005), "dim": np.array([2, 3, 4])}
     path = tmp_path / "FillEnv.sdf.npz"
-    cpu_path.save_sdf_cache(path, bytes(range(32)), [None, volume, None])
-    signature, volumes = cpu_path.load_sdf_cache(path)
+    sdf_cache.save_sdf_cache(path, bytes(range(32)), [None, volume, None])
+    signature, volumes = sdf_cache.load_sdf_cache(path)
     assert signature == bytes(range(32)) and volumes[0] is None and volumes[2] is None
     assert volumes[1].keys() == volume.keys()
     for name, value in volume.items():
         np.testing.assert_array_equal(volumes[1][name], value)
         assert volumes[1][name].dtype == value.dtype
     with pytest.raises(ValueError, match="not a plain array"):
-        cpu_path.save_sdf_cache(tmp_path / "ragged.sdf.npz", b"x", [{"sdf": np.array([[1], [1, 2]], object)}])
+        ragged = np.array([[1], [1, 2]], object)
+        sdf_cache.save_sdf_cache(tmp_path / "ragged.sdf.npz", b"x", [{"sdf": ragged}])
     assert not (tmp_path / "ragged.sdf.npz").exists()
 
     path.write_bytes(path.read_bytes()[:100])
-    assert cpu_path.load_sdf_cache(path) is None
+    assert sdf_cache.load_sdf_cache(path) is None
     assert "FillEnv.sdf.npz cannot be read (" in capsys.readouterr().err
     torn = tmp_path / "cache.sdf"
     torn.write_bytes(b"\x80\x04\x95")  # a pickle ManiSkill2 was writing when it failed
-    cpu_path._keep_built_sdf_cache(torn, tmp_path / "kept.sdf.npz")
+    sdf_cache._keep_built_sdf_cache(torn, tmp_path / "kept.sdf.npz")
     assert "the next start builds it again" in capsys.readouterr().err
     assert not (tmp_path / "kept.sdf.npz").exists()
 
@@ -230,8 +231,8 @@ def test_sdf_volumes_round_trip_through_npz_and_refuse_what_would_need_pickle(tm
 SDF_CACHE_BUILD = """
 import os, sys
 from pathlib import Path
-from common.envs import EnvConfig, cpu_path, make_env
-cpu_path.sdf_cache_dir = lambda: Path(sys.argv[1])
+from common.envs import EnvConfig, make_env, sdf_cache
+sdf_cache.sdf_cache_dir = lambda: Path(sys.argv[1])
 forks = []
 os.register_at_fork(before=lambda: forks.append(1))
 env = make_env(EnvConfig(task="Fill-v0", sim_device="cpu", n_points=64))
@@ -257,7 +258,7 @@ def test_two_envs_starting_on_an_empty_sdf_cache_build_it_once_without_forking(t
     assert sum(stdout.count("generating cached SDF volumes") for stdout, _ in outputs) == 1
     cache = sdf_dir / "FillEnv.sdf.npz"
     assert sorted(path.name for path in sdf_dir.iterdir()) == [".sdf-build.lock", "FillEnv.sdf.npz"]
-    signature, volumes = cpu_path.load_sdf_cache(cache)
+    signature, volumes = sdf_cache.load_sdf_cache(cache)
     assert len(signature) == 32 and any(volume is not None for volume in volumes)
     with np.load(cache, allow_pickle=False) as stored:  # arrays only: nothing in it needs pickle
         assert all(stored[key].dtype != object for key in stored.files)

@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 
 from common.cli import run_cli
-from common.envs import cpu_path, gpu_path, prepare
+from common.envs import gpu_path, prepare, warp_bundle
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_cuda_patches_apply_once_to_the_installed_sources_and_leave_them_alone(tmp_path):
-    installed = cpu_path._installed_warp_dir() / "native" / "warp.cu"
+    installed = warp_bundle.installed_warp_dir() / "native" / "warp.cu"
     before = installed.read_text()
     native = tmp_path / "native"
     shutil.copytree(installed.parent, native)

@@ -1,6 +1,7 @@
 """The import rules that keep the components apart (docs/design.md): ``evaluator`` never imports
-``learner``; ``actors`` imports neither ``learner`` nor ``evaluator``; ``common`` imports none of the three.
-Imports inside functions count too: a lazy import crosses a boundary as much as a top-level one."""
+``learner``; ``actors`` imports neither ``learner`` nor ``evaluator``; ``common`` imports none of the three;
+and no two modules of the project import each other, directly or round a longer circle. Imports inside
+functions count too: a lazy import crosses a boundary, or closes a circle, as much as a top-level one."""
 
 import ast
 from pathlib import Path
@@ -32,6 +33,72 @@ def test_package_imports_nothing_above_it(package: str) -> None:
                  for path in sorted((REPO / package).rglob("*.py"))
                  for imported, line in sorted(imported_packages(path)) if imported in FORBIDDEN[package]]
     assert not crossings, "\n".join(crossings)
+
+
+PACKAGES = ("common", "actors", "learner", "evaluator")
+
+
+def project_modules() -> dict[str, Path]:
+    modules = {}
+    for package in PACKAGES:
+        for path in (REPO / package).rglob("*.py"):
+            name = ".".join(path.relative_to(REPO).with_suffix("").parts)
+            modules[name.removesuffix(".__init__")] = path
+    return modules
+
+
+def imported_modules(path: Path, modules: dict[str, Path]) -> set[str]:
+    """The project modules a file imports: ``from package import module`` names the module, not the
+    package (whose ``__init__`` every submodule import runs anyway)."""
+    def owner(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found |= {owner(alias.name) for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            submodules = {f"{node.module}.{alias.name}" for alias in node.names} & modules.keys()
+            found |= submodules or {owner(node.module)}
+    return found - {None}
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    circles = []
+
+    def visit(module: str) -> None:
+        index[module] = low[module] = len(index)
+        stack.append(module)
+        for other in sorted(graph[module]):
+            if other not in index:
+                visit(other)
+                low[module] = min(low[module], low[other])
+            elif other in stack:
+                low[module] = min(low[module], index[other])
+        if low[module] == index[module]:
+            group = []
+            while not group or group[-1] != module:
+                group.append(stack.pop())
+            if len(group) > 1:
+                circles.append(sorted(group))
+
+    for module in sorted(graph):
+        if module not in index:
+            visit(module)
+    return circles
+
+
+def test_no_module_of_the_project_is_in_an_import_circle() -> None:
+    modules = project_modules()
+    graph = {name: imported_modules(path, modules) - {name} for name, path in modules.items()}
+    assert import_circles(graph) == []
+    assert import_circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
 def test_the_rule_sees_lazy_imports(tmp_path: Path) -> None:

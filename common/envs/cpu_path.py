@@ -15,18 +15,14 @@ installed packages (see ``shared/spec/maniskill2-cpu.md`` for the measurements b
   grid kernels launched only over the cells the particles reach (``mpm_grid``, through a launch list
   our kernel templates add).
 
-On either device the SDF cache lives in our cache and is built in-process, one process at a time.
-
-``activate("cuda")`` applies none of the CPU patches; it loads the CUDA build of ``gpu_path`` instead.
+``common.envs.sim_device.activate`` chooses between this path and the CUDA one (``gpu_path``); the Warp
+plumbing both share is in ``warp_bundle``, the SDF cache both use in ``sdf_cache``.
 """
 
 from __future__ import annotations
 
 import ctypes
-import fcntl
-import functools
 import hashlib
-import io
 import os
 import shutil
 import subprocess
@@ -37,14 +33,19 @@ from pathlib import Path
 
 import numpy as np
 
-from common.atomic import write_atomically
 from common.cache import cache_root, run_build_step
-from common.envs.errors import EnvError
+from common.envs.errors import SETUP_COMMAND, EnvError
+from common.envs.warp_bundle import (
+    apply_source_patches,
+    import_bundled_warp,
+    installed_warp_dir,
+    redirect_core_library,
+    serialise_kernel_builds,
+)
 
 CPU_PATH_VERSION = "1"
 SHIM_LAYER_NAME = "VK_LAYER_GP2E_external_semaphore_shim"
 SHIM_SOURCE = Path(__file__).parent / "native" / "external_semaphore_shim.c"
-SETUP_COMMAND = "bash deploy/setup.sh"
 
 
 class CpuPathError(EnvError):
@@ -62,15 +63,6 @@ def warp_cpu_dir() -> Path:
 
 def warp_core_library() -> Path:
     return warp_cpu_dir() / "lib" / "warp.so"
-
-
-def _installed_warp_dir() -> Path:
-    import importlib.util
-
-    spec = importlib.util.find_spec("warp_maniskill")
-    if spec is None or spec.origin is None:
-        raise CpuPathError(f"mani-skill2 0.5.3 (warp_maniskill) is not installed; run {SETUP_COMMAND}")
-    return Path(spec.origin).parent / "warp"
 
 
 def _publish_dir(staging: Path, target: Path) -> None:
@@ -138,19 +130,6 @@ NATIVE_SOURCE_PATCHES = [
 CPU_COMPILE_FLAGS = ["-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=1", "-fPIC", "--std=c++14"]
 
 
-def apply_source_patches(native_dir: Path, patches, error: type[EnvError]) -> None:
-    """Apply (file, text found exactly once, replacement, why) patches to a copy of Warp's native dir."""
-    for name, old, new, _why in patches:
-        path = native_dir / name
-        text = path.read_text()
-        if text.count(old) != 1:
-            raise error(
-                f"{name} does not look like mani-skill2 0.5.3's warp sources (patch anchor not found once); "
-                "reinstall mani-skill2==0.5.3"
-            )
-        path.write_text(text.replace(old, new))
-
-
 def _patch_native_sources(native_dir: Path) -> None:
     apply_source_patches(native_dir, NATIVE_SOURCE_PATCHES, CpuPathError)
 
@@ -166,7 +145,7 @@ def build_warp_cpu(force: bool = False) -> Path:
     root.mkdir(parents=True, exist_ok=True)
     staging_native = Path(tempfile.mkdtemp(dir=root, prefix=".native-"))
     shutil.rmtree(staging_native)
-    shutil.copytree(_installed_warp_dir() / "native", staging_native)
+    shutil.copytree(installed_warp_dir() / "native", staging_native)
     _patch_native_sources(staging_native)
     object_file = staging_native / "warp.cpp.o"
     run_build_step(["g++", *CPU_COMPILE_FLAGS, f"-I{staging_native}", "-c",
@@ -184,68 +163,6 @@ def prepare(force: bool = False) -> None:
     """Build everything the CPU path needs into the project cache (setup runs this once)."""
     build_vulkan_layer(force=force)
     build_warp_cpu(force=force)
-
-
-def cuda_available() -> bool:
-    """True when a CUDA driver with at least one device is present (torch may be a CPU build)."""
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            return True
-    except ImportError:
-        pass
-    try:
-        libcuda = ctypes.CDLL("libcuda.so.1")
-    except OSError:
-        return False
-    count = ctypes.c_int(0)
-    if libcuda.cuInit(0) != 0 or libcuda.cuDeviceGetCount(ctypes.byref(count)) != 0:
-        return False
-    return count.value > 0
-
-
-def resolve_sim_device(sim_device: str) -> str:
-    """Map ``cuda`` | ``cpu`` | ``auto`` to the device the simulator will use."""
-    if sim_device not in ("cuda", "cpu", "auto"):
-        raise ValueError(f"sim_device must be 'cuda', 'cpu' or 'auto', got {sim_device!r}")
-    if sim_device == "auto":
-        return "cuda" if cuda_available() else "cpu"
-    if sim_device == "cuda" and not cuda_available():
-        raise CpuPathError("sim_device='cuda' was asked for but this machine has no CUDA GPU; "
-                           "use sim_device='cpu' (or 'auto')")
-    return sim_device
-
-
-_active_device: str | None = None
-
-
-def active_device() -> str | None:
-    return _active_device
-
-
-def activate(sim_device: str) -> str:
-    """Prepare this process for soft-body envs on ``sim_device``; returns the resolved device.
-
-    The choice is per process: Warp and ManiSkill2's modules are shared, so a second call asking for
-    another device is refused rather than silently mixing GPU and CPU simulators.
-    """
-    global _active_device
-    device = resolve_sim_device(sim_device)
-    if _active_device is not None:
-        if _active_device != device:
-            raise CpuPathError(f"this process already simulates on {_active_device}; "
-                               f"start another process for sim_device={device!r}")
-        return device
-    _redirect_sdf_cache()
-    if device == "cpu":
-        _activate_cpu()
-    else:
-        from common.envs import gpu_path
-
-        gpu_path.activate_cuda()
-    _active_device = device
-    return device
 
 
 def configure_rendering() -> None:
@@ -326,22 +243,6 @@ def check_vulkan() -> None:
     _vulkan_checked = True
 
 
-def _import_bundled_warp() -> types.ModuleType:
-    """Import ManiSkill2's Warp fork the way ManiSkill2 does (as the top-level ``warp``)."""
-    warp_root = str(_installed_warp_dir().parent)
-    if warp_root not in sys.path:
-        sys.path.append(warp_root)
-    import warp
-    import warp.build
-    import warp.codegen
-    import warp.config
-
-    if getattr(warp.config, "version", None) != "0.3.1":
-        raise CpuPathError("the imported 'warp' is not ManiSkill2's bundled fork 0.3.1; "
-                           "uninstall warp-lang from this environment")
-    return warp
-
-
 def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify_fp=False, force=False):
     """Replacement for warp.build.build_dll: compile a generated CPU kernel module against our headers."""
     native_dir = warp_cpu_dir() / "native"
@@ -353,44 +254,6 @@ def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify
     partial = f"{dll_path}.partial"
     run_build_step(["g++", "-shared", "-o", partial, object_file], CpuPathError)
     os.replace(partial, dll_path)
-
-
-def _serialise_kernel_builds(module_class: type, cache_dir: Path) -> None:
-    """Let one process at a time build a kernel module into the shared cache.
-
-    Warp writes a module's generated source, object file and hash under fixed names, so env actors that
-    start together on a fresh machine could compile from, or load, each other's half-written files. Under
-    a file lock the later process finds the finished build by its hash and loads it.
-    """
-    if getattr(module_class.load, "serialised", False):
-        return
-    load = module_class.load
-    lock_path = cache_dir / ".kernel-build.lock"
-
-    def load_locked(module, device):
-        if module.dll if device == "cpu" else module.cuda:
-            return True
-        with open(lock_path, "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            return load(module, device)
-
-    load_locked.serialised = True
-    module_class.load = load_locked
-
-
-def redirect_core_library(warp: types.ModuleType, library: Path, before_load=None) -> None:
-    """Make Warp load ``library`` where it looks for the core it would have built into site-packages;
-    ``before_load()``, if given, runs first (the CUDA build preloads its NVRTC builtins)."""
-    load_dll = warp.build.load_dll
-
-    def load_our_core(dll_path):
-        if Path(dll_path).name == "warp.so" and Path(dll_path).parent.name == "bin":
-            if before_load is not None:
-                before_load()
-            return load_dll(str(library))
-        return load_dll(dll_path)
-
-    warp.build.load_dll = load_our_core
 
 
 INLINE = "static inline __attribute__((always_inline))"
@@ -475,7 +338,7 @@ def _patch_warp(warp: types.ModuleType) -> None:
     warp.config.kernel_cache_dir = str(kernels)
     redirect_core_library(warp, library)
     warp.build.build_dll = _compile_kernel_module
-    _serialise_kernel_builds(warp.context.Module, kernels)
+    serialise_kernel_builds(warp.context.Module, kernels)
     warp.init()
     runtime = warp.context.runtime
     core_alloc_host = runtime.core.alloc_host
@@ -603,130 +466,8 @@ def _copy_array_to_numpy_cpu(self, array, length):
     return np.array(array.numpy()[:length], copy=True)
 
 
-def sdf_cache_dir() -> Path:
-    return cache_root() / "sdf"
-
-
-class _InProcessPool:
-    """Stands in for ``multiprocessing.Pool`` while ManiSkill2 builds an SDF cache: its ``Pool(8)``
-    forks the env actor's process, and a fork of a Ray worker (its threads, its SIGTERM handler) hung
-    there for an hour in CI. The build runs once per machine and task, on a few meshes."""
-
-    def __init__(self, *_args, **_kwargs):
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *_exc):
-        return False
-
-    def imap(self, function, items):
-        return map(function, items)
-
-
-def sdf_cache_file(env_class_name: str) -> Path:
-    """A task's SDF volumes, kept as npz (arrays only, read without pickle)."""
-    return sdf_cache_dir() / f"{env_class_name}.sdf.npz"
-
-
-def save_sdf_cache(path: Path, signature: bytes, sdfs: list) -> None:
-    """Write ``sdfs`` (per coupled actor: None or ManiSkill2's dict of arrays) in one atomic step."""
-    arrays = {"signature": np.frombuffer(signature, dtype=np.uint8), "count": np.array(len(sdfs))}
-    for index, volume in enumerate(sdfs):
-        for name, value in (volume or {}).items():
-            arrays[f"{index}.{name}"] = np.asarray(value)
-            if arrays[f"{index}.{name}"].dtype == object:  # npz would pickle it, and we read without
-                raise ValueError(f"SDF volume {index}'s {name!r} is not a plain array")
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    write_atomically(path, buffer.getvalue())
-
-
-def load_sdf_cache(path: Path) -> tuple[bytes, list] | None:
-    """(signature, sdfs) as ``save_sdf_cache`` wrote them; None, with a note, for a file it cannot read."""
-    try:
-        with np.load(path, allow_pickle=False) as stored:
-            sdfs: list[dict | None] = [None] * int(stored["count"])
-            for key in stored.files:
-                index, _, name = key.partition(".")
-                if name:
-                    sdfs[int(index)] = {**(sdfs[int(index)] or {}), name: stored[key]}
-            return stored["signature"].tobytes(), sdfs
-    except Exception as exc:  # noqa: BLE001 - a damaged archive fails in many ways; each means rebuild
-        print(f"[gp2e] {path.name} cannot be read ({type(exc).__name__}: {exc}): building it again",
-              file=sys.stderr, flush=True)
-        return None
-
-
-def _redirect_sdf_cache() -> None:
-    """ManiSkill2 keeps its SDF cache next to its own sources as a pickle, which it reads back on every
-    start. Keep the volumes in our cache as npz instead: ManiSkill2 gets them in a pickle we write from
-    the npz into a private temporary folder (and reads nothing else), and one it builds there, in this
-    process, is saved back as npz. Build it without forking, and let one process at a time build or
-    read it, so that env actors starting together on a fresh machine build it once."""
-    import multiprocessing
-    import pickle
-
-    from mani_skill2.envs.mpm.base_env import MPMBaseEnv
-
-    if isinstance(MPMBaseEnv.__dict__.get("sdf_cache"), property):
-        return
-    setup_bodies = MPMBaseEnv._setup_mpm_bodies
-
-    @functools.wraps(setup_bodies)
-    def setup_bodies_unforked(env):
-        directory = sdf_cache_dir()
-        directory.mkdir(parents=True, exist_ok=True)
-        kept = sdf_cache_file(type(env).__name__)
-        forking_pool = multiprocessing.Pool
-        with open(directory / ".sdf-build.lock", "a") as lock, \
-                tempfile.TemporaryDirectory(prefix="gp2e-sdf-") as private:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            handed = Path(private) / "cache.sdf"
-            stored = load_sdf_cache(kept) if kept.is_file() else None
-            if stored is not None:
-                with open(handed, "wb") as handle:
-                    pickle.dump({"signature": stored[0], "sdfs": stored[1]}, handle)
-            before = _file_stamp(handed)
-            env._gp2e_sdf_pickle = str(handed)
-            multiprocessing.Pool = _InProcessPool
-            try:
-                return setup_bodies(env)
-            finally:
-                multiprocessing.Pool = forking_pool
-                del env._gp2e_sdf_pickle
-                if _file_stamp(handed) != before:  # ManiSkill2 built the volumes and wrote them there
-                    _keep_built_sdf_cache(handed, kept)
-
-    MPMBaseEnv.sdf_cache = property(lambda env: getattr(env, "_gp2e_sdf_pickle", os.devnull),
-                                    lambda env, _ignored: None)
-    MPMBaseEnv._setup_mpm_bodies = setup_bodies_unforked
-
-
-def _keep_built_sdf_cache(handed: Path, kept: Path) -> None:
-    """Save the volumes ManiSkill2 built into ``handed`` as our npz; a failure costs the next start a
-    rebuild, not this start."""
-    import pickle
-
-    try:
-        with open(handed, "rb") as handle:
-            built = pickle.load(handle)  # written by this process a moment ago, in a 0700 folder
-        save_sdf_cache(kept, built["signature"], built["sdfs"])
-    except Exception as exc:  # noqa: BLE001 - a write cut short by an error fails in many ways
-        print(f"[gp2e] could not keep the SDF cache in {kept} ({type(exc).__name__}: {exc}): the next "
-              "start builds it again", file=sys.stderr, flush=True)
-
-
-def _file_stamp(path: Path) -> tuple[int, int] | None:
-    if not path.is_file():
-        return None
-    status = path.stat()
-    return status.st_size, status.st_mtime_ns
-
-
-def _activate_cpu() -> None:
+def activate_cpu() -> None:
     configure_rendering()
-    warp = _import_bundled_warp()
+    warp = import_bundled_warp()
     _patch_warp(warp)
     _patch_mpm_envs(warp)

@@ -1,7 +1,7 @@
 """The one place that creates ManiSkill2 environments for the service.
 
 ``make_env`` validates the request (task id, device, level assets), prepares the simulator device
-(``cpu_path.activate``) and returns a :class:`ProcessedEnv` whose observations are already the
+(``sim_device.activate``) and returns a :class:`ProcessedEnv` whose observations are already the
 ``xyz`` / ``rgb`` / ``state`` arrays the policies consume.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from common.envs import cpu_path, robot_meshes
+from common.envs import cpu_path, robot_meshes, sim_device
 from common.envs.errors import EnvError
 from common.envs.observation import ObservationProcessor, ObsFrame
 
@@ -26,7 +26,6 @@ TASKS = (*SOFT_BODY_TASKS, CANARY_TASK)
 LEVEL_ASSET_TASKS = {"Pinch-v0": "pinch", "Write-v0": "write"}
 # Tasks whose observation carries a goal_pos extra, the only ones env.goal_points applies to.
 GOAL_POSITION_TASKS = (CANARY_TASK,)
-SETUP_COMMAND = cpu_path.SETUP_COMMAND
 
 
 @dataclass
@@ -109,9 +108,9 @@ def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **override
     level_dir = resolve_level_dir(config.task, config.level_dir)
     if level_dir is not None:
         kwargs["level_dir"] = str(level_dir)
-    device = cpu_path.resolve_sim_device(config.sim_device)
+    device = sim_device.resolve_sim_device(config.sim_device)
     if config.task in SOFT_BODY_TASKS:
-        cpu_path.activate(device)
+        sim_device.activate(device)
     elif device == "cpu":
         cpu_path.configure_rendering()
     cpu_path.check_vulkan()

@@ -34,9 +34,15 @@ import types
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.cache import run_build_step
-from common.envs import cpu_path
-from common.envs.errors import EnvError
+from common.cache import cache_root, run_build_step
+from common.envs.errors import SETUP_COMMAND, EnvError
+from common.envs.warp_bundle import (
+    apply_source_patches,
+    import_bundled_warp,
+    installed_warp_dir,
+    redirect_core_library,
+    serialise_kernel_builds,
+)
 
 GPU_PATH_VERSION = "1"
 DEFAULT_ARCHS = (80, 90)
@@ -150,7 +156,7 @@ def gencode_flags(archs: tuple[int, ...]) -> list[str]:
 
 def warp_cuda_dir(archs: tuple[int, ...]) -> Path:
     """Our CUDA build of Warp for these architectures; Warp's kernel cache lives here too."""
-    return cpu_path.cache_root() / f"warp-cuda-v{GPU_PATH_VERSION}-sm{'_'.join(map(str, archs))}"
+    return cache_root() / f"warp-cuda-v{GPU_PATH_VERSION}-sm{'_'.join(map(str, archs))}"
 
 
 def warp_cuda_library(archs: tuple[int, ...]) -> Path:
@@ -158,7 +164,7 @@ def warp_cuda_library(archs: tuple[int, ...]) -> Path:
 
 
 def patch_cuda_sources(native_dir: Path) -> None:
-    cpu_path.apply_source_patches(native_dir, CUDA_PATCHES, GpuPathError)
+    apply_source_patches(native_dir, CUDA_PATCHES, GpuPathError)
 
 
 def build_warp_cuda(archs: tuple[int, ...] = DEFAULT_ARCHS, toolkit: CudaToolkit | None = None,
@@ -168,14 +174,14 @@ def build_warp_cuda(archs: tuple[int, ...] = DEFAULT_ARCHS, toolkit: CudaToolkit
     if library.is_file() and not force:
         return library
     if shutil.which("g++") is None:
-        raise GpuPathError(f"g++ is missing; run {cpu_path.SETUP_COMMAND}")
+        raise GpuPathError(f"g++ is missing; run {SETUP_COMMAND}")
     toolkit = toolkit or find_cuda_toolkit()
     root = warp_cuda_dir(archs)
     root.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root, prefix=".build-"))
     try:
         native = staging / "native"
-        shutil.copytree(cpu_path._installed_warp_dir() / "native", native)
+        shutil.copytree(installed_warp_dir() / "native", native)
         patch_cuda_sources(native)
         cu_object, cpp_object = staging / "warp.cu.o", staging / "warp.cpp.o"
         build = run_build_step
@@ -240,12 +246,12 @@ def check_kernels(library: Path, archs: tuple[int, ...], out_dir: Path) -> dict[
     This is the call Warp makes on a GPU at the first step of an env; here it runs without one. Returns
     the PTX written per (module, arch); raises on the first module that does not compile.
     """
-    warp = cpu_path._import_bundled_warp()
+    warp = import_bundled_warp()
     core = load_core(library)
     core.cuda_compile_program.restype = ctypes.c_size_t
     core.cuda_compile_program.argtypes = [ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_bool,
                                           ctypes.c_bool, ctypes.c_bool, ctypes.c_char_p]
-    include_dir = str(cpu_path._installed_warp_dir() / "native").encode()
+    include_dir = str(installed_warp_dir() / "native").encode()
     out_dir.mkdir(parents=True, exist_ok=True)
     written = {}
     for name, source in sorted(mpm_kernel_sources(warp).items()):
@@ -282,7 +288,7 @@ def build_runs_on(archs: tuple[int, ...], device: int) -> str | None:
 def cached_build_for(device: int) -> Path | None:
     """A build in the cache that runs on ``device``, machine code preferred over PTX."""
     builds = {}
-    for library in cpu_path.cache_root().glob(f"warp-cuda-v{GPU_PATH_VERSION}-sm*/lib/warp.so"):
+    for library in cache_root().glob(f"warp-cuda-v{GPU_PATH_VERSION}-sm*/lib/warp.so"):
         archs = tuple(int(arch) for arch in library.parent.parent.name.rsplit("-sm", 1)[1].split("_"))
         builds.setdefault(build_runs_on(archs, device), library)
     return builds.get("machine code") or builds.get("ptx")
@@ -296,11 +302,11 @@ def activate_cuda() -> None:
     """
     arch = device_arch()
     library = cached_build_for(arch) or build_warp_cuda((arch,))
-    warp = cpu_path._import_bundled_warp()
+    warp = import_bundled_warp()
     warp.config.kernel_cache_dir = str(library.parent.parent)
-    cpu_path.redirect_core_library(warp, library, before_load=lambda: load_core(library))
+    redirect_core_library(warp, library, before_load=lambda: load_core(library))
     drop_host_launchers(warp.codegen)
-    cpu_path._serialise_kernel_builds(warp.context.Module, library.parent.parent)
+    serialise_kernel_builds(warp.context.Module, library.parent.parent)
     from mani_skill2.envs.mpm import base_env
 
     base_env.dll = str(library)

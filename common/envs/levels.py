@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 from transforms3d.quaternions import mat2quat
 
-from common.envs import cpu_path
+from common.envs import sim_device
 
 PINCH_CAMERA_SIZE = 128
 PINCH_CAMERAS = 4
@@ -88,7 +88,7 @@ def _chamfer4(first: np.ndarray, second: np.ndarray) -> tuple[float, float]:
 def write_synthetic_pinch_levels(out_dir: str | Path, count: int = 2, seed: int = 0) -> Path:
     """Write ``count`` Pinch-v0 levels, starting from ManiSkill2's default clay block on the CPU path."""
     out_dir = Path(out_dir)
-    cpu_path.activate("cpu")
+    sim_device.activate("cpu")
     import mani_skill2.envs  # noqa: F401
     from mani_skill2.envs.mpm.base_env import MPMBaseEnv
     from mani_skill2.envs.mpm.pinch_env import PinchEnv

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from common.cache import cache_root
 from common.cli import run_cli
 from common.envs import cpu_path, gpu_path
 from common.policy import layer_norm_relu
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                 modules = sorted({name for name, _ in compiled})
                 print(f"NVRTC compiled {len(modules)} kernel modules for "
                       f"{', '.join(f'sm_{arch}' for arch in archs)}: {', '.join(modules)}")
-    print(f"cache: {cpu_path.cache_root()}\nvulkan layer: {cpu_path.vulkan_layer_dir()}\n"
+    print(f"cache: {cache_root()}\nvulkan layer: {cpu_path.vulkan_layer_dir()}\n"
           f"warp cpu build: {cpu_path.warp_cpu_dir()}\n"
           f"LayerNorm+ReLU kernel: {layer_norm_relu.library_path()}")
     if args.cuda:

@@ -186,12 +186,12 @@ def evaluation_dashboard() -> dict:
                     [Query(f"{series(metrics.WEIGHTS_VERSION)} - {series(metrics.EVAL_VERSION)}", "lag")],
                     kind="stat", width=6, height=5)
     decisions_total = series(metrics.CONTROLLER_DECISIONS, "_total")
+    confirmations = Query(series(metrics.EVAL_CONFIRMATIONS, "_total"), "confirmations asked (top-ups)")
     decisions = PanelSpec("Controller decisions",
-                          "Decisions of the stage controller by action and trigger, and the top-ups asked for to "
-                          "confirm a plateau or drop (controller.confirm_episodes).",
+                          "Decisions of the stage controller by action and trigger, and the top-ups asked "
+                          "for to confirm a plateau or drop (controller.confirm_episodes).",
                           [Query(f"sum by (action, reason) ({decisions_total})", "{{action}} ({{reason}})"),
-                           Query(series(metrics.EVAL_CONFIRMATIONS, "_total"), "confirmations asked (top-ups)")],
-                          steps=True)
+                           confirmations], steps=True)
     throughput = PanelSpec("Evaluation episodes per second",
                            "Throughput of the latest evaluation, and the finished-episode rate.",
                            [Query(series(metrics.EVAL_EPISODES_PER_SECOND), "latest evaluation"),

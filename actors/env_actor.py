@@ -23,11 +23,6 @@ from common.envs import EnvConfig, EnvError, make_env
 from common.rollout import play_episode
 
 
-def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    """Weights in the form that crosses Ray cheapest (zero-copy numpy out of the object store)."""
-    return {name: tensor.detach().cpu().numpy() for name, tensor in state_dict.items()}
-
-
 class EvalWorker(PoolWorker):
     """Hosts one env; ``start()`` creates it, ``run_episode(version, [weights_ref], seed)`` plays one
     deterministic episode."""

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from actors.env_actor import state_dict_to_numpy
+from common.checkpoint import state_dict_to_numpy
 from common.contracts import PolicySpec
 from common.policy import PolicyConfig, build_policy
 

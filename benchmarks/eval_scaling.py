@@ -16,7 +16,8 @@ import ray
 
 from benchmarks._canary import canary_policy
 from common.contracts import WeightsVersion
-from evaluator.service import EvalConfig, Evaluator
+from evaluator.config import EvalConfig
+from evaluator.service import Evaluator
 
 TARGET = 1.8
 

@@ -39,6 +39,11 @@ STATE_ENCODER_KEYS = ("state_encoder.mean", "state_encoder.std", "state_encoder.
 logger = logging.getLogger(__name__)
 
 
+def state_dict_to_numpy(state_dict: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """Weights in the form that crosses Ray cheapest (zero-copy numpy out of the object store)."""
+    return {name: tensor.detach().cpu().numpy() for name, tensor in state_dict.items()}
+
+
 def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
     """Write ``payload`` to ``path`` atomically: a reader (or a crash) sees either the previous file or
     the complete new one, never a torn write."""

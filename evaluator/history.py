@@ -11,7 +11,7 @@ import dataclasses
 from typing import Any
 
 from common.contracts import Evaluation
-from evaluator.stats import wilson_interval
+from common.stats import wilson_interval
 
 
 def with_top_up(evaluation: Evaluation, top_up: Evaluation) -> Evaluation:

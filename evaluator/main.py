@@ -102,13 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.record_video <= args.episodes:
         raise ConfigError(f"--record-video must lie in 0..--episodes ({args.episodes})")
     episode_time_limit(args.episode_time_limit)  # refused here, before Ray starts
-    from actors.env_actor import state_dict_to_numpy
     from actors.ray_work import connect_ray
-    from common.checkpoint import load_checkpoint
+    from common.checkpoint import load_checkpoint, state_dict_to_numpy
     from common.contracts import PolicySpec, WeightsVersion
     from common.progress import CountProgress
-    from evaluator.service import EvalConfig, Evaluator
-    from evaluator.stats import format_mean_std, format_table
+    from common.stats import format_mean_std, format_table
+    from evaluator.config import EvalConfig
+    from evaluator.service import Evaluator
 
     payloads = []
     for path in args.checkpoint:

@@ -21,8 +21,8 @@ from typing import Any
 from common.cli import run_cli
 from common.jsonl import read_jsonl
 from common.run_files import RunFiles
+from common.stats import format_table
 from evaluator.history import evaluations_by_version
-from evaluator.stats import format_table
 
 FIGURE_SIZE_INCHES = (10.0, 8.0)
 FIGURE_DPI = 100

@@ -29,8 +29,7 @@ from common.atomic import write_atomically
 from common.cli import run_cli
 from common.config import ConfigError
 from common.run_files import RunFiles
-from evaluator.report import RunRecords, distinct_names, trigger_of
-from evaluator.stats import (
+from common.stats import (
     difference_interval,
     format_mean_std,
     format_p_value,
@@ -38,6 +37,7 @@ from evaluator.stats import (
     paired_comparison,
     wilson_interval,
 )
+from evaluator.report import RunRecords, distinct_names, trigger_of
 
 DEFAULT_EVAL_FILE = RunFiles(Path()).best_evaluation.name
 METHOD_NAMES = {

@@ -14,7 +14,7 @@ from typing import Any
 from common.config import ConfigError, apply_overrides, from_dict, load_toml
 from common.envs import TASKS, EnvConfig
 from common.policy import PolicyConfig
-from evaluator.service import EvalConfig
+from evaluator.config import EvalConfig
 from learner.controller import ControllerConfig, scaled
 from learner.trainer import TrainerConfig
 

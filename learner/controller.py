@@ -68,7 +68,7 @@ from typing import Any, Literal
 
 from common.contracts import EvalResult, Trigger
 from common.jsonl import JsonlAppender, read_jsonl
-from evaluator.stats import Trend, adjusted_standard_error, success_trend
+from common.stats import Trend, adjusted_standard_error, success_trend
 
 logger = logging.getLogger(__name__)
 

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from common.atomic import sweep_temp_files, write_atomically
+from common.checkpoint import load_checkpoint, state_dict_to_numpy
 from common.config import ConfigError
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import JsonlAppender, read_jsonl, rewrite_jsonl
@@ -100,7 +101,6 @@ class Run:
 
     def __init__(self, config: RunConfig, run_dir: Path, resume: bool, *, source=None,
                  evaluator_factory=ray_evaluator, trainer_factory=None, device: str | None = None):
-        from actors.env_actor import state_dict_to_numpy
         from common.config import to_dict
         from learner.data import open_training_source
 
@@ -218,8 +218,6 @@ class Run:
                             version, len(kept))
 
     def version_payload(self, version: int) -> dict[str, Any]:
-        from common.checkpoint import load_checkpoint
-
         return load_checkpoint(self.files.version(version))
 
     def submit_evaluation(self, force: bool = False) -> None:

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from evaluator.stats import (
+from common.stats import (
     adjusted_standard_error,
     clopper_pearson_interval,
     difference_interval,

@@ -8,12 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from actors.env_actor import state_dict_to_numpy
+from common.checkpoint import state_dict_to_numpy
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import read_jsonl
 from common.policy import PolicyConfig, build_policy
+from evaluator.config import EvalConfig
 from evaluator.history import evaluations_by_version, with_top_up
-from evaluator.service import EvalConfig, Evaluator, EvaluatorError
+from evaluator.service import Evaluator, EvaluatorError
 
 PICKCUBE_STATE_DIM = 27  # qpos 9, qvel 9, base, tcp and goal positions 3 each
 ENV_CONFIG = {"task": "PickCube-v0", "sim_device": "cpu", "n_points": 64}

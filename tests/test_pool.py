@@ -23,7 +23,8 @@ from actors.pool import (
     run_episodes,
 )
 from common.contracts import WeightsVersion
-from evaluator.service import EvalConfig, Evaluator, EvaluatorError
+from evaluator.config import EvalConfig
+from evaluator.service import Evaluator, EvaluatorError
 
 
 class Crashes:

@@ -16,8 +16,8 @@ from PIL import Image
 
 from common.jsonl import read_jsonl
 from common.run_files import RunFiles
+from common.stats import wilson_interval
 from evaluator import report
-from evaluator.stats import wilson_interval
 
 REPO = Path(__file__).resolve().parents[1]
 EPISODES = 10

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from actors.env_actor import state_dict_to_numpy
-from common.checkpoint import STATE_ENCODER_KEYS, load_checkpoint, policy_from_checkpoint
+from common.checkpoint import STATE_ENCODER_KEYS, load_checkpoint, policy_from_checkpoint, state_dict_to_numpy
 from common.config import ConfigError, from_dict
 from common.data.source import InMemoryBatchSource
 from common.policy import PolicyConfig, StateEncoder, build_policy

@@ -13,8 +13,8 @@ import pytest
 
 from common.config import ConfigError
 from common.run_files import RunFiles
+from common.stats import format_p_value
 from evaluator import table
-from evaluator.stats import format_p_value
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -191,10 +191,14 @@ class RunConfig:
     metrics: MetricsSection = field(default_factory=MetricsSection)
     data_parallel: DataParallelSection = field(default_factory=DataParallelSection)
 
+    def stage_step_limit(self, stage: int, stage_two_start: int | None = None) -> int:
+        """The step at which a stage ends at the latest: its budget (``ControllerConfig.stage_end_step``),
+        capped by ``run.max_steps``."""
+        end = self.controller.stage_end_step(stage, stage_two_start)
+        return self.run.max_steps if end is None else min(self.run.max_steps, end)
+
     def stage_one_step_limit(self) -> int:
-        """The step at which stage one ends at the latest: its budget, capped by ``run.max_steps``."""
-        budget = self.controller.stage_one_max_steps
-        return self.run.max_steps if budget is None else min(self.run.max_steps, budget)
+        return self.stage_step_limit(1)
 
     def __post_init__(self):
         if self.trainer.batch_size < self.data_parallel.workers:

@@ -162,6 +162,16 @@ class ControllerConfig:
             raise ValueError(f"confirm_episodes must be >= 0 (0: decide at once), got "
                              f"{self.confirm_episodes}")
 
+    def stage_end_step(self, stage: int, stage_two_origin: int | None) -> int | None:
+        """The run step at which a stage's step budget ends it (None: no budget). Stage two's counts from
+        ``stage_two_origin``, the step where its training began. ``RunConfig.stage_step_limit`` caps it
+        by ``run.max_steps``; this is the one place the budgets become steps."""
+        if stage == 1:
+            return self.stage_one_max_steps
+        if self.stage_two_max_steps is None or stage_two_origin is None:
+            return None
+        return stage_two_origin + self.stage_two_max_steps
+
     def evaluations_to_decide(self, stage: int) -> int:
         """The fewest evaluations of a stage after which a plateau or drop can end it. Stage two's peak
         starts at the reloaded best, so under the peak rule its first evaluation can already count."""
@@ -464,18 +474,14 @@ class Controller:
 
     def _budget_trigger(self, result: EvalResult) -> str | None:
         """Why the current stage's step budget ends it at this result, or None."""
-        config = self.config
+        origin = self._stage_two_origin_step
+        end = self.config.stage_end_step(self._stage, origin)
+        if end is None or result.step < end:
+            return None
         if self._stage == 1:
-            if config.stage_one_max_steps is not None and result.step >= config.stage_one_max_steps:
-                return f"stage-one step budget reached: step {result.step} >= {config.stage_one_max_steps}"
-        elif config.stage_two_max_steps is not None:
-            steps_in_stage = result.step - self._stage_two_origin_step
-            if steps_in_stage >= config.stage_two_max_steps:
-                return (
-                    f"stage-two step budget reached: {steps_in_stage} steps since the switch at step "
-                    f"{self._stage_two_origin_step} (budget {config.stage_two_max_steps})"
-                )
-        return None
+            return f"stage-one step budget reached: step {result.step} >= {end}"
+        return (f"stage-two step budget reached: {result.step - origin} steps since the switch at step "
+                f"{origin} (budget {self.config.stage_two_max_steps})")
 
     def _trigger(self, result: EvalResult, numbers: dict[str, Any],
                  trend: Trend | None) -> tuple[Trigger, str] | None:

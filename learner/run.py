@@ -377,13 +377,8 @@ class Run:
 
     def stage_step_limit(self) -> int:
         """The step at which the current stage ends at the latest (run.max_steps caps both stages)."""
-        limits, ceiling = self.config.controller, self.config.run.max_steps
-        if self.trainer.stage == 1:
-            return self.config.stage_one_step_limit()
-        if limits.stage_two_max_steps is None:
-            return ceiling
         start = self.state.stage_two_start if self.state.stage_two_start is not None else self.trainer.step
-        return min(ceiling, start + limits.stage_two_max_steps)
+        return self.config.stage_step_limit(self.trainer.stage, start)
 
     def budget_reached(self) -> bool:
         """The current stage has used its steps."""

@@ -85,3 +85,14 @@ def test_the_shipped_decision_configs_can_decide():
                                                  ["run.max_steps=8500"])) == []
     forced = load_run_config(CANARY_IV, ["controller.force_switch_at_eval=1", "controller.two_stage=false"])
     assert unreachable_decisions(forced) == []
+
+
+def test_stage_limits_are_the_budgets_as_run_steps_capped_by_max_steps():
+    config = load_run_config([], ["run.max_steps=5000", "controller.stage_one_max_steps=2000",
+                                  "controller.stage_two_max_steps=1000"])
+    assert config.stage_step_limit(1) == config.stage_one_step_limit() == 2000
+    assert config.stage_step_limit(2, stage_two_start=2400) == 3400
+    assert config.stage_step_limit(2, stage_two_start=4500) == 5000  # run.max_steps caps it
+    config.controller.stage_two_max_steps = None
+    assert config.stage_step_limit(2, stage_two_start=2400) == 5000
+    assert config.controller.stage_end_step(2, 2400) is None

@@ -140,7 +140,15 @@ class Run:
         self.earlier_timing: dict[str, float] = dict(self.state.timing)
         self.state.sessions += 1
         if resume:
+            self.restore_stage_two_origin()
             self.finish_interrupted_switch()
+
+    def restore_stage_two_origin(self) -> None:
+        """Give the resumed controller the step where stage two's training began, from ``state.json``:
+        its log holds the origin only as of the last decision, which may predate
+        ``stage_two_started``."""
+        if self.controller.stage == 2 and self.state.stage_two_start is not None:
+            self.controller.stage_two_started(self.state.stage_two_start)
 
     def finish_interrupted_switch(self) -> None:
         """Redo a switch to stage two that the controller logged but the run did not live to carry out.
@@ -346,8 +354,10 @@ class Run:
         metrics.STAGE.set(2)
         metrics.BATCH_SIZE.set(decision.batch_size)
         metrics.UPDATES_PER_ROUND.set(decision.updates_per_round)
-        self.trainer.save(self.files.latest)
+        # state.json first: it holds where stage two began, which neither the decision log (it has the
+        # decision's step) nor latest.pt says. A kill before latest.pt is saved redoes the switch.
         self.save_state()
+        self.trainer.save(self.files.latest)
         self.progress.message(f"[learner] stage two from v{decision.reload_version}: batch "
                               f"{decision.batch_size}, updates/round {decision.updates_per_round}")
 

@@ -8,6 +8,7 @@ The real evaluator and env actors are tested in tests/test_evaluator.py and end 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 import torch
 
 from common.checkpoint import load_checkpoint
-from common.contracts import EpisodeResult, Evaluation, Trigger, WeightsVersion
+from common.contracts import EpisodeResult, EvalResult, Evaluation, Trigger, WeightsVersion
 from common.data.source import InMemoryBatchSource
 from common.jsonl import JsonlAppender, read_jsonl
 from common.run_files import RunFiles, RunState
@@ -368,6 +369,49 @@ def test_resume_redoes_a_switch_that_a_kill_interrupted(tmp_path):
     for name, value in resumed.trainer.policy.state_dict().items():
         assert torch.equal(value, reloaded[name]), name
     assert load_checkpoint(resumed.files.latest)["stage"] == 2
+
+
+def switch_one_round_behind(tmp_path, config) -> Run:
+    """Version 1 (step 2) is observed after one more stage-one round: the switch is decided at step 2,
+    and stage two's training begins at step 4."""
+    run, evaluator = start(tmp_path, config, hold=True)
+    run.trainer.train_round()
+    run.submit_evaluation(force=True)
+    run.trainer.train_round()
+    evaluator.release(1)
+    return run
+
+
+def test_a_kill_before_stage_twos_first_decision_keeps_where_stage_two_began(tmp_path):
+    config = config_with("controller.force_switch_at_eval=1", "controller.stage_two_max_steps=4")
+    run = switch_one_round_behind(tmp_path, config)
+    run.observe_finished()
+    assert run.controller.stage == 2 and run.state.stage_two_start == 4
+    run.close()  # killed before any stage-two evaluation: the log's origin is the decision's step, 2
+
+    resumed, _ = start(tmp_path, config, resume=True, hold=True)
+    at_six = EvalResult(version=2, step=6, stage=2, successes=1, episodes=EPISODES)
+    assert resumed.controller.preview(at_six).action == "continue"  # 2 steps of 4, not 4 of 4
+    at_eight = dataclasses.replace(at_six, step=8)
+    assert resumed.controller.preview(at_eight).trigger == Trigger.STEP_BUDGET
+    assert resumed.stage_step_limit() == 8
+    resumed.close()
+
+
+def test_the_switch_records_where_stage_two_began_before_saving_its_weights(tmp_path, monkeypatch):
+    run = switch_one_round_behind(tmp_path, config_with("controller.force_switch_at_eval=1"))
+    save = run.trainer.save
+
+    def killed_at_latest(path):
+        if path == run.files.latest:
+            raise KeyboardInterrupt
+        return save(path)
+
+    monkeypatch.setattr(run.trainer, "save", killed_at_latest)
+    with pytest.raises(KeyboardInterrupt):
+        run.observe_finished()
+    assert RunState.load(run.files.state).stage_two_start == 4
+    run.close()
 
 
 def test_the_run_state_round_trips_and_refuses_a_damaged_file(tmp_path):

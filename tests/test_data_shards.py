@@ -332,6 +332,11 @@ def test_edited_manifest_is_refused(tmp_path: Path) -> None:
     manifest_path.write_text(json.dumps(manifest))
     with pytest.raises(ShardError, match="n_shards, n_episodes, n_transitions, source_episode_ids disagree"):
         open_dataset(root)
+    without_totals = {key: value for key, value in manifest.items()
+                      if key not in ("n_shards", "n_episodes", "n_transitions", "source_episode_ids")}
+    manifest_path.write_text(json.dumps(without_totals))
+    with pytest.raises(ShardError, match="lacks n_shards, n_episodes, n_transitions, source_episode_ids"):
+        open_dataset(root)
 
     kept = manifest["shards"]
     episode_ids = sorted(e["episode_id"] for shard in kept for e in shard["episodes"])

@@ -672,9 +672,13 @@ class Dataset:
         """The manifest's totals must match its shard list: an edited manifest is refused, not half-read."""
         derived = {"n_shards": len(self.shards), "n_episodes": len(self.episode_lengths),
                    "n_transitions": self.n_transitions, "source_episode_ids": self.episode_ids}
-        wrong = [key for key, value in derived.items() if key in manifest and manifest[key] != value]
+        path = self.root / MANIFEST_NAME
+        missing = [key for key in derived if key not in manifest]
+        if missing:  # every manifest this project wrote has them; without them nothing checks the list
+            raise ShardError(f"{path}: lacks {', '.join(missing)} (edited by hand?); reconvert the dataset",
+                             path)
+        wrong = [key for key, value in derived.items() if manifest[key] != value]
         if wrong:
-            path = self.root / MANIFEST_NAME
             raise ShardError(
                 f"{path}: {', '.join(wrong)} disagree with the shards it lists (edited by hand?); "
                 "reconvert the dataset", path,

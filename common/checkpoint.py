@@ -108,13 +108,26 @@ def trained_env(payload: dict[str, Any], path: str | Path) -> dict[str, Any] | N
 
 def policy_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Policy:
     """The trained policy alone (for actors and the evaluator), in eval mode."""
-    return policy_from_payload(load_checkpoint(path, map_location=device), device)
+    return policy_from_payload(load_checkpoint(path, map_location=device), device, path)
 
 
-def policy_from_payload(payload: dict[str, Any], device: str | torch.device = "cpu") -> Policy:
-    """The policy of an already loaded checkpoint, in eval mode."""
-    policy = PolicySpec.from_dict(payload).build()
-    policy.load_state_dict(payload["model"])
+def policy_from_payload(payload: dict[str, Any], device: str | torch.device = "cpu",
+                        path: str | Path = "the checkpoint") -> Policy:
+    """The policy of an already loaded checkpoint, in eval mode. A policy config this code cannot build
+    (a key it does not know) or weights that do not fit it is one ``CheckpointError`` naming ``path``:
+    the evaluator builds the policy here, in its driver, before any actor starts."""
+    try:
+        policy = PolicySpec.from_dict(payload).build()
+    except (UserError, TypeError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{path}: its policy config cannot be built by this code ({exc}); evaluate it "
+                              "with the version of the project that trained it") from None
+    try:
+        policy.load_state_dict(payload["model"])
+    except RuntimeError as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        detail = " ".join(lines[:2]) + (f" and {len(lines) - 2} more" if len(lines) > 2 else "")
+        raise CheckpointError(f"{path}: its weights do not fit its policy config ({detail}); the file is "
+                              "not one the learner wrote, or was edited") from None
     return policy.to(device).eval()
 
 

@@ -9,8 +9,11 @@ through ``ray.util.metrics``, which Ray's own metrics endpoint serves; Ray prefi
 from __future__ import annotations
 
 import logging
+import socket
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+from common.config import ConfigError
 
 PREFIX = "gp2e"
 logger = logging.getLogger(__name__)
@@ -61,6 +64,15 @@ def serve(host: str, port: int) -> int:
     """Start the learner's /metrics endpoint; returns the bound port (``port=0`` picks a free one)."""
     server, _thread = start_http_server(port, addr=host, registry=REGISTRY)
     return server.server_port
+
+
+def check_host(host: str) -> None:
+    """Refuse a ``metrics.host`` that does not resolve, before a run directory or Ray exists."""
+    try:
+        socket.getaddrinfo(host, None)
+    except OSError as exc:
+        raise ConfigError(f"metrics.host: {host!r} does not resolve ({exc.strerror or exc}); use 127.0.0.1, "
+                          "0.0.0.0 or a name of this machine") from None
 
 
 def start_endpoint(host: str, port: int, who: str = "") -> str:

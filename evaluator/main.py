@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--record-video must lie in 0..--episodes ({args.episodes})")
     episode_time_limit(args.episode_time_limit)  # refused here, before Ray starts
     from actors.ray_work import connect_ray
-    from common.checkpoint import load_checkpoint, state_dict_to_numpy
+    from common.checkpoint import load_checkpoint, policy_from_payload, state_dict_to_numpy
     from common.contracts import PolicySpec, WeightsVersion
     from common.progress import CountProgress
     from common.stats import format_mean_std, format_table
@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(path).is_file():
             raise FileNotFoundError(f"checkpoint {path} does not exist")
         payloads.append(load_checkpoint(path))
+        policy_from_payload(payloads[-1], "cpu", path)  # refused here, before any actor starts
     env = env_for(payloads[0], args.checkpoint[0], args.task, args.sim_device, args.level_dir)
     log = episodes_log(args.json_out) if args.json_out else None
     keys = [evaluation_key(path, env, args.max_episode_steps) for path in args.checkpoint] if log else []

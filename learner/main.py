@@ -120,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         config = load_run_config(args.config, args.overrides)
         run_dir = new_run_dir(config, args.run_dir)
+    if config.metrics.enabled:
+        from common import metrics
+
+        metrics.check_host(config.metrics.host)
     for line in unreachable_decisions(config):
         print(f"[learner] warning: {line}", file=sys.stderr, flush=True)
     address = args.address or os.environ.get("RAY_ADDRESS") or config.ray.address

@@ -98,8 +98,8 @@ class TrainerConfig:
     """On CPU, keep freed activation memory in the process for the next step (see keep_host_memory)."""
 
     def __post_init__(self) -> None:
-        if not self.lr > 0 or not math.isfinite(self.lr):
-            raise ValueError(f"lr must be positive, got {self.lr}")
+        if not 0 < self.lr <= 1:
+            raise ValueError(f"lr must be in (0, 1] (Adam's steps overflow far above that), got {self.lr}")
         if not self.gripper_loss_weight > 0 or not math.isfinite(self.gripper_loss_weight):
             raise ValueError(f"gripper_loss_weight must be positive, got {self.gripper_loss_weight}")
         if not 0.0 <= self.ema_decay < 1.0:

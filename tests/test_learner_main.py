@@ -54,6 +54,8 @@ def ctrl_c_once(args, log_path, ready, never_ready: str, wait_seconds: float = 6
     ("env.task=Fly-v0", "env.task"),
     ("trainer.batch_size=many", "trainer.batch_size"),
     ("eval.episodes=0", "episodes"),
+    ("trainer.lr=1e300", "lr must be in (0, 1]"),
+    ("metrics.host=no-such-host.invalid", "metrics.host"),
 ])
 def test_bad_config_is_one_line_exit_2_and_leaves_no_run_dir(tmp_path, override, key):
     result = learner("--set", f"run.out_dir={tmp_path / 'runs'}", "--set", override, timeout=120)

@@ -316,3 +316,33 @@ def test_a_run_with_the_weight_average_resumes_and_reloads_exactly(source, tmp_p
     assert all(torch.equal(best["training_model"][k], v) for k, v in resumed.policy.state_dict().items())
     with pytest.raises(ValueError, match="ema_decay"):
         small_config(ema_decay=1.0)
+
+
+@pytest.mark.parametrize("edit", ["unknown policy key", "weights of another head"])
+def test_a_checkpoint_whose_policy_cannot_be_built_is_refused_before_any_actor_starts(source, tmp_path, edit,
+                                                                                     capsys, monkeypatch):
+    """evaluator.main builds the policy in its driver: one line naming the file, and Ray never starts."""
+    from actors import ray_work
+    from common.checkpoint import CheckpointError, policy_from_checkpoint
+    from common.cli import run_cli
+    from evaluator import main as evaluator_main
+
+    def no_ray(*_args, **_kwargs):
+        raise AssertionError("Ray was started for a checkpoint that cannot be evaluated")
+
+    monkeypatch.setattr(ray_work, "connect_ray", no_ray)
+
+    path = tmp_path / "c.pt"
+    Trainer(small_config(), PolicyConfig(backbone="pointnet"), source, seed=0).save(path)
+    payload = torch.load(path, weights_only=True)
+    if edit == "unknown policy key":
+        payload["policy_config"]["bogus"] = 1
+    else:
+        payload["policy_config"]["action_chunk"] = 3
+    torch.save(payload, path)
+    expected = "policy config cannot be built" if edit == "unknown policy key" else "weights do not fit"
+    with pytest.raises(CheckpointError, match=expected):
+        policy_from_checkpoint(path)
+    assert run_cli(evaluator_main.main, ["--checkpoint", str(path), "--task", "PickCube-v0"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: ") and len(error.strip().splitlines()) == 1 and expected in error

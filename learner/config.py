@@ -117,6 +117,12 @@ class RaySection:
     """CPUs of the local Ray this run starts (unset: every core); ignored when joining a cluster."""
 
 
+    def __post_init__(self):
+        if self.num_cpus is not None and self.num_cpus < 1:
+            raise ValueError(f"num_cpus must be at least 1 when given (unset: every core), got "
+                             f"{self.num_cpus}")
+
+
 @dataclass
 class MetricsSection:
     """The ``[metrics]`` table: the learner's Prometheus endpoint (a busy port falls back to a free one)."""
@@ -242,6 +248,28 @@ def unreachable_decisions(config: RunConfig) -> list[str]:
                 f"switch leaves fewer than the {needed} evaluations the {controller.rule} rule needs "
                 f"({rule_keys}) before run.max_steps = {ceiling:,}, and stage two ends there; raise "
                 "run.max_steps or evaluate more often")
+    return lines
+
+
+def cluster_misfits(config: RunConfig, nodes: list[dict[str, float]]) -> list[str]:
+    """Why a cluster whose alive nodes have these total resources (Ray's names: "CPU", "GPU") can never
+    start what the run asks for, one line each, naming the keys (empty: it fits). Ray would wait for
+    such resources for ever: right on a cluster that autoscales, a hang on a fixed one."""
+    def most(name: str) -> float:
+        return max((node.get(name, 0.0) for node in nodes), default=0.0)
+
+    lines = []
+    evaluation = config.eval
+    needs = {"CPU": evaluation.actor_num_cpus, "GPU": evaluation.actor_num_gpus}
+    if not any(all(node.get(name, 0.0) >= amount for name, amount in needs.items()) for node in nodes):
+        lines.append(f"no node can hold an env actor: eval.actor_num_cpus = {needs['CPU']:g} and "
+                     f"eval.actor_num_gpus = {needs['GPU']:g}, and the largest node has "
+                     f"{most('CPU'):g} CPUs and {most('GPU'):g} GPUs")
+    workers = config.data_parallel
+    cpus = sum(node.get("CPU", 0.0) for node in nodes)
+    if workers.workers > 1 and workers.workers * workers.cpus_per_worker > cpus:
+        lines.append(f"data_parallel.workers = {workers.workers} x data_parallel.cpus_per_worker = "
+                     f"{workers.cpus_per_worker:g} CPUs, and the cluster has {cpus:g}")
     return lines
 
 

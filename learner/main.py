@@ -26,7 +26,7 @@ from common.atomic import write_atomically
 from common.cli import USER_ERRORS, run_cli
 from common.config import ConfigError, apply_overrides, from_dict
 from common.run_files import RunFiles
-from learner.config import RunConfig, load_run_config, unreachable_decisions
+from learner.config import RunConfig, cluster_misfits, load_run_config, unreachable_decisions
 from learner.config_reference import describe_keys
 
 RESUMABLE_KEYS = ("run.max_steps", "controller.stage_one_max_steps", "controller.stage_two_max_steps",
@@ -74,6 +74,20 @@ def resumed_config(run_dir: Path, files: list[str], overrides: list[str]) -> Run
     if overrides:
         write_atomically(files.config, json.dumps(dataclasses.asdict(config), indent=1))
     return config
+
+
+def refuse_what_the_cluster_cannot_hold(config: RunConfig, fixed: bool) -> None:
+    """On the local Ray this process started (``fixed``), a request no node can hold is refused before
+    the run directory exists; on a cluster it joined, which may autoscale, it is a warning."""
+    import ray
+
+    misfits = cluster_misfits(config, [node["Resources"] for node in ray.nodes() if node["Alive"]])
+    if misfits and fixed:
+        raise ConfigError(f"{misfits[0]}; the local Ray will not grow: lower it, or join a larger cluster "
+                          "with --address")
+    for line in misfits:
+        print(f"[learner] warning: {line}; the run waits until the cluster can hold it", file=sys.stderr,
+              flush=True)
 
 
 def new_run_dir(config: RunConfig, explicit: str | None) -> Path:
@@ -141,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     if recipe is None:  # shards to train on exist: refuse damaged ones before anything starts
         check_training_shards(config.env, Path(data.shards), verify=True)
     connect_ray(address, config.ray.num_cpus, dashboard=True, log_to_driver=True)
+    refuse_what_the_cluster_cannot_hold(config, fixed=not address)
     if recipe is not None:
         make_shards(recipe, data.workers, address)
         check_training_shards(config.env, Path(data.shards), verify=True)

@@ -78,6 +78,19 @@ def test_demo_seeds_overlapping_the_evaluation_seeds_are_refused_before_anything
     assert not (tmp_path / "runs").exists() and not (tmp_path / "demos").exists()
 
 
+def test_an_env_actor_the_local_ray_cannot_hold_is_refused_before_anything_is_made(tmp_path):
+    """Before, this trained to its budget and then waited for ever for an evaluation."""
+    settings = ["eval.actor_num_cpus=3", "ray.num_cpus=2", "metrics.enabled=false",
+                f"data.shards={tmp_path / 'shards'}", f"data.demos={tmp_path / 'd' / 'trajectory.h5'}"]
+    overrides = [arg for item in settings for arg in ("--set", item)]
+    result = learner(*overrides, "--run-dir", str(tmp_path / "run"), timeout=300)
+    assert result.returncode == 2, result.stderr[-2000:]
+    message = result.stderr.strip().splitlines()[-1]
+    assert message.startswith("error: no node can hold an env actor: eval.actor_num_cpus = 3")
+    assert "--address" in message and "Traceback" not in result.stderr
+    assert not (tmp_path / "run").exists() and not (tmp_path / "d").exists()
+
+
 def test_a_cadence_that_cannot_decide_is_warned_about_naming_the_keys(tmp_path):
     """The warning comes before anything starts; here the missing demos then refuse the run."""
     result = learner("--set", "eval.eval_every=100", "--set", "data.generate_episodes=0",

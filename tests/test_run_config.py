@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from common.config import ConfigError, to_dict
-from learner.config import load_run_config, unreachable_decisions
+from learner.config import cluster_misfits, load_run_config, unreachable_decisions
 
 
 @pytest.mark.parametrize("override, key", [
@@ -96,3 +96,17 @@ def test_stage_limits_are_the_budgets_as_run_steps_capped_by_max_steps():
     config.controller.stage_two_max_steps = None
     assert config.stage_step_limit(2, stage_two_start=2400) == 5000
     assert config.controller.stage_end_step(2, 2400) is None
+
+
+def test_a_request_no_node_can_hold_is_named_with_its_keys():
+    two_cpus = [{"CPU": 2.0}]
+    assert cluster_misfits(load_run_config(), two_cpus) == []
+    (line,) = cluster_misfits(load_run_config([], ["eval.actor_num_cpus=3"]), two_cpus)
+    assert line == ("no node can hold an env actor: eval.actor_num_cpus = 3 and eval.actor_num_gpus = 0, and "
+                    "the largest node has 2 CPUs and 0 GPUs")
+    gpu_node = [{"CPU": 2}, {"CPU": 1, "GPU": 1}]
+    assert cluster_misfits(load_run_config([], ["eval.actor_num_gpus=0.5"]), gpu_node) == []
+    (line,) = cluster_misfits(load_run_config([], ["data_parallel.workers=4"]), two_cpus)
+    assert "data_parallel.workers = 4 x data_parallel.cpus_per_worker = 1 CPUs, and the cluster has 2" in line
+    with pytest.raises(ConfigError, match="ray: num_cpus must be at least 1"):
+        load_run_config([], ["ray.num_cpus=0"])

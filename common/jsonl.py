@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from common.atomic import write_atomically
+from common.atomic import cannot_write, write_atomically
 from common.errors import UserError
 
 logger = logging.getLogger(__name__)
@@ -75,7 +75,12 @@ class JsonlAppender:
         self.cut_bytes = cut_torn_tail(self.path)
 
     def append(self, record: dict[str, Any]) -> None:
-        with open(self.path, "a", encoding="utf-8") as handle:
-            handle.write(json.dumps(record) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        """A full disk or a read-only folder is a ``WriteError`` naming the log; a partial line it leaves
+        is a torn tail, cut on the next open."""
+        try:
+            with open(self.path, "a", encoding="utf-8") as handle:
+                handle.write(json.dumps(record) + "\n")
+                handle.flush()
+                os.fsync(handle.fileno())
+        except OSError as exc:
+            raise cannot_write(self.path, exc) from None

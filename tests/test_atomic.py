@@ -1,12 +1,15 @@
 """Whole-file writes: the usual permissions, nothing left behind on failure, leftovers swept."""
 
+import errno
 import os
 import stat
 
 import pytest
 
-from common.atomic import sweep_temp_files, write_atomically
+from common.atomic import WriteError, sweep_temp_files, write_atomically
 from common.checkpoint import load_checkpoint, save_checkpoint
+from common.cli import run_cli
+from common.jsonl import JsonlAppender
 
 
 def test_written_file_has_the_permissions_the_umask_gives(tmp_path):
@@ -24,12 +27,28 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path, monkeypa
     write_atomically(target, "old")
 
     def crash(*_):
-        raise OSError("disk full")
+        raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(os, "fsync", crash)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(WriteError, match=f"cannot write {target}: No space left on device"):
         write_atomically(target, "new")
     assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]
+
+
+def test_a_missing_folder_or_a_full_log_is_a_one_line_error_naming_the_file(tmp_path, monkeypatch, capsys):
+    missing = tmp_path / "gone" / "summary.json"
+    with pytest.raises(WriteError, match=f"cannot write {missing}: No such file or directory"):
+        write_atomically(missing, "{}")
+    log = JsonlAppender(tmp_path / "eval.jsonl")
+
+    def full(*_):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    assert run_cli(lambda _argv: log.append({"version": 1}), []) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith(f"error: cannot write {log.path}: No space left on device")
+    assert len(error.splitlines()) == 1
 
 
 def test_leftovers_of_killed_writes_are_swept(tmp_path):

@@ -110,6 +110,7 @@ def test_the_rule_sees_lazy_imports(tmp_path: Path) -> None:
 def test_every_error_a_user_can_fix_is_a_user_error_and_one_line_with_exit_code_2(capsys):
     """run_cli turns exactly the UserError family (and a missing file) into one line and exit 2."""
     from actors.pool import WorkerStartError
+    from common.atomic import WriteError
     from common.cli import USAGE_EXIT_CODE, run_cli
     from common.config import ConfigError
     from common.data.demos import DemoError
@@ -121,7 +122,7 @@ def test_every_error_a_user_can_fix_is_a_user_error_and_one_line_with_exit_code_
     from common.run_files import RunDirError
 
     for error in (ConfigError, EnvError, CpuPathError, WorkerStartError, DemoError, ShardError, JsonlError,
-                  RunDirError, FileNotFoundError):
+                  RunDirError, WriteError, FileNotFoundError):
         def failing(_argv, error=error):
             raise error("what to fix, and how")
 

@@ -218,15 +218,17 @@ class Run:
                 self._held[version] = finished[version]
                 self._top_up_played[version] = episodes.get(version, {})
             elif self.files.version(version).is_file():
-                payload = self.version_payload(version)
                 kept = episodes.get(version, {})
-                self.evaluator.submit(WeightsVersion(version, payload["step"], payload["stage"]),
-                                      self._to_numpy(payload["model"]), finished=kept)
+                self.submit_saved_version(version, kept)
                 logger.info("resubmitted version %d for evaluation (%d of its episodes had finished)",
                             version, len(kept))
 
-    def version_payload(self, version: int) -> dict[str, Any]:
-        return load_checkpoint(self.files.version(version))
+    def submit_saved_version(self, version: int, finished: dict[int, dict[str, Any]],
+                             top_up: int = 0) -> None:
+        """Hand the evaluator a version from its checkpoint file (a rerun after a crash, or a top-up)."""
+        payload = load_checkpoint(self.files.version(version))
+        self.evaluator.submit(WeightsVersion(version, payload["step"], payload["stage"]),
+                              self._to_numpy(payload["model"]), finished=finished, top_up=top_up)
 
     def submit_evaluation(self, force: bool = False) -> None:
         """Hand the current weights to the evaluator; while it is backed up, skip the version (and count
@@ -308,10 +310,7 @@ class Run:
         if evaluation.top_up_episodes or not self.controller.needs_confirmation(evaluation.result()):
             return False
         count = self.config.controller.confirm_episodes
-        payload = self.version_payload(version)
-        self.evaluator.submit(WeightsVersion(version, evaluation.step, evaluation.stage),
-                              self._to_numpy(payload["model"]), finished=self._top_up_played.pop(version, {}),
-                              top_up=count)
+        self.submit_saved_version(version, self._top_up_played.pop(version, {}), top_up=count)
         self._confirming.add(version)
         from common import metrics
 

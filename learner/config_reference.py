@@ -154,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=REFERENCE,
                         help="where the page goes (default docs/config.md)")
     args = parser.parse_args(argv)
-    missing = undocumented(collect_keys())
+    keys = collect_keys()
+    missing = undocumented(keys)
     if missing:
         print(f"keys without a description (write a docstring below the field): {', '.join(missing)}",
               file=sys.stderr)
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
     write_atomically(args.out, text)
-    print(f"wrote {args.out} ({len(collect_keys())} keys)")
+    print(f"wrote {args.out} ({len(keys)} keys)")
     return 0
 
 

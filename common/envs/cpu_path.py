@@ -35,6 +35,7 @@ import numpy as np
 
 from common.cache import cache_root, run_build_step
 from common.envs.errors import SETUP_COMMAND, EnvError
+from common.envs.kernel_flags import PORTABLE_FLAGS, kernel_compile_flags
 from common.envs.warp_bundle import (
     apply_source_patches,
     import_bundled_warp,
@@ -127,9 +128,6 @@ NATIVE_SOURCE_PATCHES = [
     ),
 ]
 
-CPU_COMPILE_FLAGS = ["-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=1", "-fPIC", "--std=c++14"]
-
-
 def _patch_native_sources(native_dir: Path) -> None:
     apply_source_patches(native_dir, NATIVE_SOURCE_PATCHES, CpuPathError)
 
@@ -148,7 +146,7 @@ def build_warp_cpu(force: bool = False) -> Path:
     shutil.copytree(installed_warp_dir() / "native", staging_native)
     _patch_native_sources(staging_native)
     object_file = staging_native / "warp.cpp.o"
-    run_build_step(["g++", *CPU_COMPILE_FLAGS, f"-I{staging_native}", "-c",
+    run_build_step(["g++", *PORTABLE_FLAGS, f"-I{staging_native}", "-c",
                     str(staging_native / "warp.cpp"), "-o", str(object_file)], CpuPathError)
     staging_lib = root / ".warp.so.partial"
     run_build_step(["g++", "-shared", "-o", str(staging_lib), str(object_file)], CpuPathError)
@@ -246,7 +244,7 @@ def check_vulkan() -> None:
 def _compile_kernel_module(cpp_path, cu_path, dll_path, config="release", verify_fp=False, force=False):
     """Replacement for warp.build.build_dll: compile a generated CPU kernel module against our headers."""
     native_dir = warp_cpu_dir() / "native"
-    flags = list(CPU_COMPILE_FLAGS)
+    flags = list(kernel_compile_flags())
     if verify_fp:
         flags.append("-DWP_VERIFY_FP")
     object_file = f"{cpp_path}.o"
@@ -319,10 +317,11 @@ def _launch_list_templates(codegen: types.ModuleType) -> None:
 
 
 def kernel_cache_dir(codegen: types.ModuleType) -> Path:
-    """Where kernel modules built from the current templates live: Warp's cache hash covers the kernels'
-    Python source only, so a change of our templates must not find modules built from the old ones."""
+    """Where kernel modules built from the current templates and compiler flags live: Warp's cache hash
+    covers the kernels' Python source only, so a change of our templates or flags must not find modules
+    built from the old ones."""
     templates = (codegen.cpu_module_header, codegen.cpu_module_template, codegen.cpu_kernel_template,
-                 codegen.cpu_function_template)
+                 codegen.cpu_function_template, *kernel_compile_flags())
     digest = hashlib.sha256("\0".join(templates).encode()).hexdigest()[:16]
     return warp_cpu_dir() / f"kernels-{digest}"
 
@@ -399,11 +398,25 @@ def _patch_mpm_envs(warp: types.ModuleType) -> None:
     from warp_maniskill.mpm.mpm_model import MPMModelBuilder
     from warp_maniskill.mpm.mpm_simulator import Simulator
 
-    from common.envs.mpm_grid import trim_grid_launches
+    from common.envs.contact_kernels import list_live_pairs
+    from common.envs.fast_launch import PackedLaunch
+    from common.envs.mpm_contacts import ContactTrimmedLaunch
+    from common.envs.mpm_grid import GridTrimmedLaunch
+
+    off = speedups_off()
+    packed = PackedLaunch(warp)
+    contacts = ContactTrimmedLaunch(packed, warp, list_live_pairs)
+    grid = GridTrimmedLaunch(contacts)
+    packed.enabled, contacts.enabled, grid.enabled = ("launch" not in off, "contacts" not in off,
+                                                      "grid" not in off)
 
     class CpuSimulator(Simulator):
         def __init__(self, device="cpu"):
             super().__init__(device="cpu")
+
+        def simulate(self, model, state_in, state_out, dt):
+            contacts.particle_radius = float(model.struct.particle_radius)
+            super().simulate(model, state_in, state_out, dt)
 
     class CpuModelBuilder(MPMModelBuilder):
         def finalize(self, device="cpu"):
@@ -417,7 +430,7 @@ def _patch_mpm_envs(warp: types.ModuleType) -> None:
             module.MPMSimulator = CpuSimulator
         if hasattr(module, "MPMModelBuilder"):
             module.MPMModelBuilder = CpuModelBuilder
-    trim_grid_launches(mpm_simulator, warp)
+    _replace_launch(mpm_simulator, warp, grid)
     base_env.dll = str(warp_core_library())
     pinch_env.compute_chamfer_distance = _chamfer_distance_kdtree
 
@@ -426,6 +439,53 @@ def _patch_mpm_envs(warp: types.ModuleType) -> None:
     env_class._initialize_render_particles = _initialize_render_particles_cpu
     env_class.update_render = _update_render_cpu
     env_class.copy_array_to_numpy = _copy_array_to_numpy_cpu
+    if "sync" not in off:
+        env_class.sync_actors = _sync_actors_cpu
+
+
+SPEEDUPS_OFF_VARIABLE = "GP2E_CPU_PATH_OFF"
+SPEEDUPS = ("grid", "contacts", "launch", "sync")
+"""The run-time speedups of the CPU path, each bit for bit ManiSkill2's own step: grid kernels over the
+reached cells (``mpm_grid``), contacts for the pairs that can touch (``mpm_contacts``), launches
+without Warp's Python cost (``fast_launch``), body poses written into the MPM states in place."""
+
+
+def speedups_off() -> frozenset[str]:
+    """The speedups ``GP2E_CPU_PATH_OFF`` (comma-separated) turns off, for benchmarks and checks."""
+    named = frozenset(name.strip() for name in os.environ.get(SPEEDUPS_OFF_VARIABLE, "").split(",")
+                      if name.strip())
+    unknown = sorted(named - set(SPEEDUPS))
+    if unknown:
+        raise CpuPathError(f"{SPEEDUPS_OFF_VARIABLE} names {', '.join(unknown)}; the CPU path's speedups are "
+                           f"{', '.join(SPEEDUPS)}")
+    return named
+
+
+def _sync_actors_cpu(self):
+    """ManiSkill2's ``sync_actors`` writing the coupled bodies' poses and velocities into every MPM
+    state's arrays in place, where ManiSkill2 builds two temporary Warp arrays per state."""
+    if not self._coupled_actors:
+        return
+    body_q = np.empty((len(self._coupled_actors), 7), dtype=np.float32)
+    body_qd = np.empty((len(self._coupled_actors), 6), dtype=np.float32)
+    for index, actor in enumerate(self._coupled_actors):
+        pose = actor.pose
+        body_q[index, :3] = pose.p
+        body_q[index, 3:6] = pose.q[1:]  # SAPIEN's (w, x, y, z) as Warp's (x, y, z, w)
+        body_q[index, 6] = pose.q[0]
+        body_qd[index, :3] = actor.angular_velocity
+        body_qd[index, 3:] = actor.velocity
+    for state in self.mpm_states:
+        state.body_q.numpy()[:] = body_q
+        state.body_qd.numpy()[:] = body_qd
+
+
+def _replace_launch(simulator_module: types.ModuleType, warp: types.ModuleType, launch) -> None:
+    """Give ``simulator_module`` (warp_maniskill's ``mpm_simulator``) a ``wp`` launching with ``launch``."""
+    standin = types.ModuleType(warp.__name__)
+    standin.__dict__.update(warp.__dict__)
+    standin.launch = launch
+    simulator_module.wp = standin
 
 
 def _setup_render_particles_cpu(self):

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import ctypes
 import math
-import types
 from typing import Any
 
 import numpy as np
@@ -106,13 +105,3 @@ def launch_list_setter(module: Any, device: str):
         setter.argtypes = [ctypes.POINTER(ctypes.c_int), ctypes.c_int]
         setter.restype = None
     return setter
-
-
-def trim_grid_launches(simulator_module: types.ModuleType, warp: types.ModuleType) -> GridTrimmedLaunch:
-    """Give ``simulator_module`` (warp_maniskill's ``mpm_simulator``) a ``wp`` whose ``launch`` trims."""
-    launch = GridTrimmedLaunch(warp.launch)
-    standin = types.ModuleType(warp.__name__)
-    standin.__dict__.update(warp.__dict__)
-    standin.launch = launch
-    simulator_module.wp = standin
-    return launch

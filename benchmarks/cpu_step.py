@@ -10,11 +10,14 @@ simulator state after every step. Configurations, each adding one piece to the o
     +contacts  particle-shape contacts made only for the pairs that can touch
     +launch    kernel launches without Warp's Python cost
     +sync      body poses written into the MPM states in place (everything on: the default)
+    -shadows   and no shadow in the pictures (env.render_shadows = false): the same physics, but the
+               clouds' colours change, so it is an option, not the default
 
 Rounds alternate the order of the configurations, and the fastest round of each counts (other jobs
 share these machines). Printed per task and configuration: median wall and process CPU seconds per
 step (the first step, which may compile kernels, left out), the ratio today / this, and whether every
-step's digest equals today's. The last line per task checks the target whole-step ratio. This is a
+step's digest equals today's (the physics; pictures are not in it). The last line per task checks the
+target whole-step ratio with shadows, as today. This is a
 benchmark: it prints, it does not assert (``tests/test_cpu_speedups.py`` checks the equality).
 
     python -m benchmarks.cpu_step [--tasks Fill-v0 Hang-v0] [--steps 6] [--rounds 2]
@@ -37,12 +40,13 @@ from common.envs.factory import SOFT_BODY_TASKS
 from common.envs.kernel_flags import BUILD_VARIABLE, choose_build, cpu_features
 from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
 
-CONFIGURATIONS = {  # name: (kernel build, speedups off)
-    "today": ("portable", "contacts,launch,sync"),
-    "+build": ("auto", "contacts,launch,sync"),
-    "+contacts": ("auto", "launch,sync"),
-    "+launch": ("auto", "sync"),
-    "+sync": ("auto", ""),
+CONFIGURATIONS = {  # name: (kernel build, speedups off, shadows)
+    "today": ("portable", "contacts,launch,sync", True),
+    "+build": ("auto", "contacts,launch,sync", True),
+    "+contacts": ("auto", "launch,sync", True),
+    "+launch": ("auto", "sync", True),
+    "+sync": ("auto", "", True),
+    "-shadows": ("auto", "", False),
 }
 TARGETS = {"Fill-v0": 1.5, "Hang-v0": 1.7, "Excavate-v0": 1.5, "Pour-v0": 1.5}
 """Issue 40's whole-step targets (today / everything on); Pinch-v0 and Write-v0 have none."""
@@ -50,10 +54,12 @@ SYNTHETIC_LEVELS = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_
 
 
 def traced(task: str, configuration: str, steps: int, level_dir: str | None) -> dict:
-    build, off = CONFIGURATIONS[configuration]
+    build, off, shadows = CONFIGURATIONS[configuration]
     command = [sys.executable, "-m", "common.envs.physics_trace", "--task", task, "--steps", str(steps)]
     if level_dir:
         command += ["--level-dir", level_dir]
+    if not shadows:
+        command.append("--no-shadows")
     variables = {**os.environ, BUILD_VARIABLE: build, SPEEDUPS_OFF_VARIABLE: off, "LP_NUM_THREADS": "1"}
     result = subprocess.run(command, capture_output=True, text=True, env=variables)
     if result.returncode != 0:
@@ -106,10 +112,10 @@ def main() -> None:
                 print(f"{name:<13} {wall:11.3f} {cpu:10.3f} {best['today'][0] / wall:10.2f}  {same}")
             if task in TARGETS:
                 ratio = best["today"][0] / best["+sync"][0]
-                exact = all(digests[name] == digests["today"] for name in names)
+                exact = all(digests[name] == digests["today"] for name in names)  # shadows: not physics
                 verdict = "PASS" if ratio >= TARGETS[task] and exact else "MISS"
                 print(f"whole step {ratio:.2f}x faster, target >= {TARGETS[task]}x, bit-identical: {exact}  "
-                      f"{verdict}")
+                      f"{verdict}; without shadows {best['today'][0] / best['-shadows'][0]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -219,3 +219,22 @@ def test_a_speedup_name_that_does_not_exist_is_refused(monkeypatch):
     monkeypatch.setenv(SPEEDUPS_OFF_VARIABLE, "contacts,shadows")
     with pytest.raises(CpuPathError, match="names shadows"):
         speedups_off()
+
+
+@pytest.mark.slow
+def test_pictures_without_shadows_change_the_colours_not_the_physics():
+    from common.envs import EnvConfig, make_env
+
+    played = {}
+    for shadows in (True, False):
+        env = make_env(EnvConfig(task="Fill-v0", sim_device="cpu", n_points=256, render_shadows=shadows))
+        try:
+            lights = env.unwrapped._scene.get_all_lights()
+            assert any(light.shadow for light in lights) == shadows
+            digests = played_digests(env, steps=2)
+            rgb = env.step(np.zeros(env.action_space.shape, np.float32))[0]["rgb"]
+        finally:
+            env.close()
+        played[shadows] = (digests, rgb)
+    assert played[True][0] == played[False][0]
+    assert not np.array_equal(played[True][1], played[False][1])

@@ -55,6 +55,10 @@ class EnvConfig:
     the goal (GOAL_POSITION_TASKS: PickCube-v0; ignored elsewhere)."""
     level_dir: str | None = None
     """Directory of Pinch-v0 and Write-v0 level files (unset: ManiSkill2's downloaded assets)."""
+    render_shadows: bool = True
+    """Soft-body tasks: render the shadow of their main light, as ManiSkill2 does. False makes a Fill-v0
+    picture about 45 % cheaper but changes the colours in the clouds (not the physics): evaluate a policy
+    the way it was trained."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Extra keyword arguments for gymnasium.make of the task, as a TOML table."""
 
@@ -111,6 +115,8 @@ def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **override
     device = sim_device.resolve_sim_device(config.sim_device)
     if config.task in SOFT_BODY_TASKS:
         sim_device.activate(device)
+        honour_shadow_setting()
+        kwargs.setdefault("enable_shadow", config.render_shadows)
     elif device == "cpu":
         cpu_path.configure_rendering()
     cpu_path.check_vulkan()
@@ -124,6 +130,25 @@ def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **override
         env = gym.make(config.task, **kwargs)
     robot_meshes.use_for(env)
     return env
+
+
+def honour_shadow_setting() -> None:
+    """Make ManiSkill2's soft-body envs cast shadows only when given ``enable_shadow`` (their own lighting
+    casts one whatever it says)."""
+    from mani_skill2.envs.mpm.base_env import MPMBaseEnv
+
+    lighting = MPMBaseEnv._setup_lighting
+    if getattr(lighting, "honours_enable_shadow", False):
+        return
+
+    def setup_lighting(env):
+        lighting(env)
+        if not env.enable_shadow:
+            for light in env._scene.get_all_lights():
+                light.shadow = False
+
+    setup_lighting.honours_enable_shadow = True
+    MPMBaseEnv._setup_lighting = setup_lighting
 
 
 def quiet_headless_renderer() -> None:

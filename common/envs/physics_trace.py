@@ -42,10 +42,11 @@ def state_digest(env) -> str:
     return digest.hexdigest()
 
 
-def trace(task: str, steps: int, seed: int = 0, level_dir: str | None = None) -> Trace:
+def trace(task: str, steps: int, seed: int = 0, level_dir: str | None = None,
+          render_shadows: bool = True) -> Trace:
     from common.envs import EnvConfig, make_env
 
-    env = make_env(EnvConfig(task=task, sim_device="cpu", level_dir=level_dir))
+    env = make_env(EnvConfig(task=task, sim_device="cpu", level_dir=level_dir, render_shadows=render_shadows))
     try:
         env.reset(seed=seed)
         rng = np.random.default_rng(seed)
@@ -69,8 +70,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=5, help="env steps after the reset (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="reset and action seed (default 0)")
     parser.add_argument("--level-dir", default=None, help="levels for Pinch-v0 / Write-v0")
+    parser.add_argument("--no-shadows", action="store_true",
+                        help="render without the light's shadow (env.render_shadows = false)")
     args = parser.parse_args(argv)
-    print(json.dumps(asdict(trace(args.task, args.steps, args.seed, args.level_dir))))
+    print(json.dumps(asdict(trace(args.task, args.steps, args.seed, args.level_dir, not args.no_shadows))))
 
 
 if __name__ == "__main__":

@@ -13,11 +13,14 @@ simulator state after every step. Configurations, each adding one piece to the o
     -shadows   and no shadow in the pictures (env.render_shadows = false): the same physics, but the
                clouds' colours change, so it is an option, not the default
 
-Rounds alternate the order of the configurations, and the fastest round of each counts (other jobs
-share these machines). Printed per task and configuration: median wall and process CPU seconds per
-step (the first step, which may compile kernels, left out), the ratio today / this, and whether every
-step's digest equals today's (the physics; pictures are not in it). The last line per task checks the
-target whole-step ratio with shadows, as today. This is a
+Rounds alternate the order of the configurations, and the fastest round of each counts (other jobs share
+these machines; on a busy machine the process CPU time, which counts the render thread too, is the
+steadier of the two ratios, and the verdict takes the smaller). Printed per task and configuration:
+median wall and process CPU seconds per step (the first step, which may compile kernels, left out), the
+ratio today / this, and whether every step's digest equals today's (the physics; pictures are not in
+it). The last line per task checks the target whole-step ratio with shadows, as today. Last, in this
+process, the Python cost of one kernel launch (g2p over one particle, its native call subtracted)
+through Warp's ``launch`` and through the CPU path's (``common/envs/fast_launch.py``). This is a
 benchmark: it prints, it does not assert (``tests/test_cpu_speedups.py`` checks the equality).
 
     python -m benchmarks.cpu_step [--tasks Fill-v0 Hang-v0] [--steps 6] [--rounds 2]
@@ -26,12 +29,14 @@ benchmark: it prints, it does not assert (``tests/test_cpu_speedups.py`` checks 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import platform
 import subprocess
 import sys
 import tempfile
+import time
 
 import numpy as np
 
@@ -65,6 +70,44 @@ def traced(task: str, configuration: str, steps: int, level_dir: str | None) -> 
     if result.returncode != 0:
         raise SystemExit(f"{task} {configuration} failed:\n{result.stderr[-2000:]}")
     return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+LAUNCH_TARGET_US = 5.0
+"""Issue 40's target for the Python cost of a kernel launch."""
+
+
+def launch_overhead(launches: int = 3000) -> dict[str, float]:
+    """Microseconds of Python per launch of g2p over one particle, Warp's launch and ours, each less the
+    bare native call with the same packed arguments."""
+    from common.envs import EnvConfig, make_env
+
+    env = make_env(EnvConfig(task="Fill-v0", sim_device="cpu", n_points=256))
+    import warp  # ManiSkill2's bundled fork, importable once an env has loaded it
+
+    try:
+        env.reset(seed=0)
+        raw = env.unwrapped
+        from mpm.mpm_integrator import g2p
+
+        arguments = [raw.mpm_model.struct, raw.mpm_states[0].struct, raw.mpm_states[1].struct, 1e-4]
+        ours = sys.modules["warp_maniskill.mpm.mpm_simulator"].wp.launch._launch._launch
+        timings = {}
+        for name, launch in (("warp.launch", warp.launch), ("fast_launch", ours)):
+            for _ in range(100):
+                launch(g2p, dim=1, inputs=arguments, device="cpu")
+            started = time.perf_counter()
+            for _ in range(launches):
+                launch(g2p, dim=1, inputs=arguments, device="cpu")
+            timings[name] = (time.perf_counter() - started) / launches * 1e6
+        packed = [warp.types.launch_bounds_t(1), *(value._c_struct_ for value in arguments[:3]),
+                  ctypes.c_float(1e-4)]
+        started = time.perf_counter()
+        for _ in range(launches):
+            g2p.forward_cpu(*packed)
+        native = (time.perf_counter() - started) / launches * 1e6
+    finally:
+        env.close()
+    return {name: value - native for name, value in timings.items()}
 
 
 def cpu_name() -> str:
@@ -105,17 +148,26 @@ def main() -> None:
                     if trace["digests"] != digests[name]:
                         digests[name] = []  # a configuration that is not even repeatable
             print(f"\n{task} ({args.steps} steps, {args.rounds} rounds)")
-            print(f"{'configuration':<13} {'wall s/step':>11} {'cpu s/step':>10} {'today/this':>10}  physics")
+            print(f"{'configuration':<13} {'wall s/step':>11} {'cpu s/step':>10} {'today/this wall':>15} "
+                  f"{'cpu':>5}  physics")
+            today_wall, today_cpu = best["today"]
             for name in names:
                 wall, cpu = best[name]
                 same = "bit-identical" if digests[name] and digests[name] == digests["today"] else "DIFFERS"
-                print(f"{name:<13} {wall:11.3f} {cpu:10.3f} {best['today'][0] / wall:10.2f}  {same}")
+                print(f"{name:<13} {wall:11.3f} {cpu:10.3f} {today_wall / wall:15.2f} "
+                      f"{today_cpu / cpu:5.2f}  {same}")
             if task in TARGETS:
-                ratio = best["today"][0] / best["+sync"][0]
+                wall_ratio, cpu_ratio = today_wall / best["+sync"][0], today_cpu / best["+sync"][1]
                 exact = all(digests[name] == digests["today"] for name in names)  # shadows: not physics
-                verdict = "PASS" if ratio >= TARGETS[task] and exact else "MISS"
-                print(f"whole step {ratio:.2f}x faster, target >= {TARGETS[task]}x, bit-identical: {exact}  "
-                      f"{verdict}; without shadows {best['today'][0] / best['-shadows'][0]:.2f}x")
+                verdict = "PASS" if min(wall_ratio, cpu_ratio) >= TARGETS[task] and exact else "MISS"
+                print(f"whole step {wall_ratio:.2f}x faster in wall time, {cpu_ratio:.2f}x in CPU time, "
+                      f"target >= {TARGETS[task]}x, bit-identical: {exact}  {verdict}; without shadows "
+                      f"{today_wall / best['-shadows'][0]:.2f}x / {today_cpu / best['-shadows'][1]:.2f}x")
+    overhead = launch_overhead()
+    print("\nPython cost per kernel launch (native call subtracted): " +
+          ", ".join(f"{name} {value:.1f} us" for name, value in overhead.items()) +
+          f"; target <= {LAUNCH_TARGET_US} us  "
+          f"{'PASS' if overhead['fast_launch'] <= LAUNCH_TARGET_US else 'MISS'}")
 
 
 if __name__ == "__main__":

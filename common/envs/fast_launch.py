@@ -4,7 +4,8 @@ A soft-body step launches about 700 kernels. Warp 0.3.1's ``launch`` spends 45-1
 it rebinds the kernel's entry points with ``eval`` every time (it waits for a CUDA entry point that a
 CPU build never gets), builds a new ctypes class for every vector argument, and a new ``array_t`` for
 every array argument. This launcher resolves the entry point once, keeps one by-value class per vector
-type, and reuses each array's ``array_t`` for as long as the array has the same memory and shape. The
+type, reuses each array's ``array_t`` for as long as the array has the same memory and shape, and the
+launch bounds of each size. The
 kernel then gets the same argument bytes, so results do not change; anything else (CUDA, adjoints, a
 recording tape) goes to Warp's own ``launch``. ``enabled = False`` sends everything there.
 """
@@ -15,6 +16,8 @@ import ctypes
 import weakref
 
 import numpy as np
+
+MAX_CACHED_BOUNDS = 256
 
 
 class PackedLaunch:
@@ -27,16 +30,23 @@ class PackedLaunch:
         self._arrays: dict[int, tuple[weakref.ref, int, tuple, ctypes.Structure]] = {}
         self._value_types: dict[type, type] = {}
         self._plans: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._bounds: dict = {}  # launch dims seen (a few per task; the contact count varies): bounds
 
     def __call__(self, kernel, dim, inputs=(), outputs=(), adj_inputs=(), adj_outputs=(), device="cpu",
                  adjoint=False):
-        runtime = self._warp.context.runtime
-        if not self.enabled or device != "cpu" or adjoint or adj_inputs or adj_outputs or runtime.tape:
+        if not self.enabled or device != "cpu" or adjoint or adj_inputs or adj_outputs or \
+                self._warp.context.runtime.tape:
             return self._launch(kernel, dim, list(inputs), list(outputs), list(adj_inputs), list(adj_outputs),
                                 device, adjoint)
-        if not kernel.module.load(device):
-            return None
-        bounds = self._warp.types.launch_bounds_t(dim)
+        if kernel.forward_cpu is None:
+            if not kernel.module.load(device):
+                return None
+            kernel.hook()
+        bounds = self._bounds.get(dim)
+        if bounds is None:
+            if len(self._bounds) >= MAX_CACHED_BOUNDS:
+                self._bounds.clear()
+            bounds = self._bounds[dim] = self._warp.types.launch_bounds_t(dim)
         if bounds.size <= 0:
             return None
         arguments = [*inputs, *outputs]
@@ -50,8 +60,6 @@ class PackedLaunch:
         params = [bounds]
         for value, (pack, name, kind) in zip(arguments, plan, strict=True):
             params.append(pack(kernel, name, kind, value))
-        if kernel.forward_cpu is None:
-            kernel.hook()
         kernel.forward_cpu(*params)
         return None
 

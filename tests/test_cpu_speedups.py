@@ -143,6 +143,14 @@ def test_shape_reaches_describe_each_kind_of_shape():
 SOFT_BODY_TASKS = ["Fill-v0", "Hang-v0", "Excavate-v0", "Pour-v0", "Pinch-v0", "Write-v0"]
 
 
+def synthetic_level_dir(task: str, tmp_path) -> str | None:
+    """A synthetic level for Pinch-v0 and Write-v0 (no downloaded assets here), None for the others."""
+    from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
+
+    writers = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
+    return str(writers[task](tmp_path / "levels", count=1)) if task in writers else None
+
+
 def played_digests(env, steps: int) -> list[str]:
     from common.envs.physics_trace import ACTION_SCALE, state_digest
 
@@ -160,11 +168,9 @@ def played_digests(env, steps: int) -> list[str]:
 @pytest.mark.parametrize("task", SOFT_BODY_TASKS)
 def test_trimmed_contact_launches_give_the_steps_of_full_ones_bit_for_bit(task, tmp_path):
     from common.envs import EnvConfig, make_env
-    from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
     from common.envs.mpm_contacts import ContactTrimmedLaunch
 
-    writers = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
-    level_dir = str(writers[task](tmp_path / "levels", count=1)) if task in writers else None
+    level_dir = synthetic_level_dir(task, tmp_path)
     env = make_env(EnvConfig(task=task, sim_device="cpu", n_points=256, level_dir=level_dir))
     contacts = sys.modules["warp_maniskill.mpm.mpm_simulator"].wp.launch._launch
     try:
@@ -188,25 +194,28 @@ def test_trimmed_contact_launches_give_the_steps_of_full_ones_bit_for_bit(task, 
         assert 0 < listed < in_full, (listed, in_full)  # pairs were skipped, and some were run
 
 
-def traced_digests(task: str, build: str, speedups_off: str) -> list[str]:
+def traced_digests(task: str, build: str, speedups_off: str, level_dir: str | None) -> list[str]:
     from common.envs.cpu_path import SPEEDUPS_OFF_VARIABLE
 
     variables = {**os.environ, BUILD_VARIABLE: build, SPEEDUPS_OFF_VARIABLE: speedups_off}
-    result = subprocess.run([sys.executable, "-m", "common.envs.physics_trace", "--task", task, "--steps",
-                             "3"], capture_output=True, text=True, timeout=1800, env=variables)
+    command = [sys.executable, "-m", "common.envs.physics_trace", "--task", task, "--steps", "3"]
+    if level_dir:
+        command += ["--level-dir", level_dir]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=1800, env=variables)
     assert result.returncode == 0, result.stderr[-3000:]
     return json.loads(result.stdout.strip().splitlines()[-1])["digests"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["Fill-v0", "Hang-v0"])
-def test_the_fast_cpu_path_gives_the_steps_of_maniskill2s_own_bit_for_bit(task):
+@pytest.mark.parametrize("task", SOFT_BODY_TASKS)
+def test_the_fast_cpu_path_gives_the_steps_of_maniskill2s_own_bit_for_bit(task, tmp_path):
     """This CPU's kernel build with every speedup against the portable build with none (ManiSkill2's
     own launches), one process each, since a process builds and loads its kernels once."""
     from common.envs.cpu_path import SPEEDUPS
 
-    reference = traced_digests(task, "portable", ",".join(SPEEDUPS))
-    fast = traced_digests(task, "auto", "")
+    level_dir = synthetic_level_dir(task, tmp_path)
+    reference = traced_digests(task, "portable", ",".join(SPEEDUPS), level_dir)
+    fast = traced_digests(task, "auto", "", level_dir)
     assert len(reference) == 4 and len(set(reference)) == 4
     assert fast == reference
 

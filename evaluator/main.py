@@ -93,6 +93,17 @@ def kept_episodes(log: Path, key: dict) -> dict[int, dict]:
     return {record["seed"]: record["result"] for record in read_jsonl(log) if record["key"] == key}
 
 
+def finish_episodes_log(log: Path, keys: list[dict]) -> int:
+    """Drop this evaluation's kept episodes from ``log`` once its JSON is written, keeping those of any
+    other evaluation an interrupted run left in the same file; returns how many were kept."""
+    others = [record for record in read_jsonl(log) if record["key"] not in keys] if log.is_file() else []
+    if others:
+        write_atomically(log, "".join(json.dumps(record) + "\n" for record in others))
+    else:
+        log.unlink(missing_ok=True)
+    return len(others)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.task is not None and args.task not in TASKS:
@@ -170,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table({label: {env.task: rates}}))
     if args.json_out:
         write_atomically(args.json_out, json.dumps([summary.to_dict() for summary in summaries], indent=1))
-        log.unlink(missing_ok=True)  # the evaluation is complete: its episodes are in the JSON
+        others = finish_episodes_log(log, keys)  # this evaluation's episodes are in the JSON now
+        if others:
+            print(f"{log} still keeps {others} episodes of another evaluation an interrupted run wrote to "
+                  f"{args.json_out}; they are reused when that command runs again", flush=True)
     if args.record_video:
         from evaluator.video import record_episodes
 

@@ -298,3 +298,19 @@ def test_a_top_up_pools_into_its_own_version_once_and_an_orphan_is_left_out():
         with_top_up(pooled[2], top_up)
     with pytest.raises(ValueError, match="cannot extend version 1"):
         with_top_up(first, top_up)
+
+
+def test_a_finished_evaluation_leaves_the_kept_episodes_of_another_one_in_the_same_file(tmp_path):
+    from common.jsonl import JsonlAppender
+    from evaluator.main import episodes_log, finish_episodes_log
+
+    log = episodes_log(str(tmp_path / "eval.json"))
+    ours, theirs = {"checkpoint_sha256": "a"}, {"checkpoint_sha256": "b"}
+    appender = JsonlAppender(log)
+    for key, seed in ((ours, 1), (theirs, 1), (ours, 2), (theirs, 5)):
+        appender.append({"key": key, "seed": seed, "result": {"success": True}})
+    assert finish_episodes_log(log, [ours]) == 2
+    assert [(record["key"], record["seed"]) for record in read_jsonl(log)] == [(theirs, 1), (theirs, 5)]
+    assert finish_episodes_log(log, [theirs]) == 0
+    assert not log.exists()
+    assert finish_episodes_log(log, [ours]) == 0  # nothing kept at all: nothing to do

@@ -31,9 +31,10 @@ import time
 from pathlib import Path
 from typing import Any, Protocol
 
+from common import metrics
 from common.atomic import sweep_temp_files, write_atomically
 from common.checkpoint import load_checkpoint, state_dict_to_numpy
-from common.config import ConfigError
+from common.config import ConfigError, to_dict
 from common.contracts import Evaluation, PolicySpec, WeightsVersion
 from common.jsonl import JsonlAppender, read_jsonl, rewrite_jsonl
 from common.run_files import RunFiles, RunState
@@ -85,7 +86,6 @@ def new_or_resumed_trainer(config: RunConfig, source, device: str, latest: Path 
 def ray_evaluator(config: RunConfig, files: RunFiles, spec: PolicySpec) -> EvaluationService:
     """The evaluator on the Ray cluster, with its env actor pool, ``eval.jsonl`` and each finished
     episode in ``eval_episodes.jsonl``."""
-    from common.config import to_dict
     from evaluator.service import Evaluator
 
     episodes = JsonlAppender(files.eval_episodes_log)
@@ -101,7 +101,6 @@ class Run:
 
     def __init__(self, config: RunConfig, run_dir: Path, resume: bool, *, source=None,
                  evaluator_factory=ray_evaluator, trainer_factory=None, device: str | None = None):
-        from common.config import to_dict
         from learner.data import open_training_source
 
         self.started = time.perf_counter()
@@ -250,7 +249,6 @@ class Run:
         handed = time.perf_counter()
         self.evaluator.submit(weights, self._to_numpy(self.trainer.deployed_policy.state_dict()))
         self._count_eval_wait(time.perf_counter() - handed)
-        from common import metrics
 
         metrics.WEIGHTS_VERSION.set(weights.version)
 
@@ -268,7 +266,6 @@ class Run:
         return not self.controller.stopped and self.trainer.stage == stage and self.stop_signal is None
 
     def _count_eval_wait(self, seconds: float) -> None:
-        from common import metrics
 
         self.eval_wait_seconds += seconds
         metrics.EVAL_WAIT_SECONDS.inc(seconds)
@@ -312,7 +309,6 @@ class Run:
         count = self.config.controller.confirm_episodes
         self.submit_saved_version(version, self._top_up_played.pop(version, {}), top_up=count)
         self._confirming.add(version)
-        from common import metrics
 
         metrics.EVAL_CONFIRMATIONS.inc()
         self.progress.message(f"[learner] eval v{version} step {evaluation.step} stage {evaluation.stage}: "
@@ -331,7 +327,6 @@ class Run:
         return {"asked": len(asked), "upheld": sum(observed[v] in DECIDING_TRIGGERS for v in asked)}
 
     def export_evaluation(self, evaluation: Evaluation, decision: Decision) -> None:
-        from common import metrics
 
         metrics.EVAL_VERSION.set(evaluation.version)
         metrics.EVAL_SUCCESS_RATE.set(evaluation.success_rate)
@@ -348,7 +343,6 @@ class Run:
         self.trainer.set_stage(2, decision.batch_size, decision.updates_per_round, decision.reset_optimizer)
         self.state.stage_two_start = self.trainer.step
         self.controller.stage_two_started(self.trainer.step)
-        from common import metrics
 
         metrics.STAGE.set(2)
         metrics.BATCH_SIZE.set(decision.batch_size)
@@ -369,7 +363,6 @@ class Run:
                 self.files.version(version).unlink(missing_ok=True)
 
     def export_round(self, stats) -> None:
-        from common import metrics
 
         metrics.TRAIN_LOSS.set(stats.train_loss)
         if stats.validation_loss is not None:

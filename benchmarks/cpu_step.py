@@ -86,6 +86,7 @@ def launch_overhead(launches: int = 3000) -> dict[str, float]:
 
     try:
         env.reset(seed=0)
+        env.step(np.zeros(env.action_space.shape, np.float32))  # g2p reads the grid bounds a step sets
         raw = env.unwrapped
         from mpm.mpm_integrator import g2p
 

@@ -149,3 +149,29 @@ def test_help_explains_the_command(capsys) -> None:
     for phrase in ("--task", "--episodes", "--seed", "--out", "--n-points", "--goal-points", "--control-mode",
                    "actors.generate", "resume", "RAY_ADDRESS"):
         assert phrase in text
+
+
+@pytest.mark.slow
+def test_a_seed_gives_the_same_episode_whatever_the_worker_recorded_before() -> None:
+    """A plain ManiSkill2 reset kept PhysX state: seed 6 after seed 0 differed from step 34 on."""
+    from actors.convert import ConversionPlan
+    from actors.experts.base import SOURCE_CONTROL_MODE, SUCCESS_HOLD_STEPS
+    from actors.record import RecordingWorker
+    from common.envs import EnvConfig
+
+    plan = ConversionPlan(EnvConfig(task="PickCube-v0", sim_device="cpu", n_points=64),
+                          source_mode=SOURCE_CONTROL_MODE)
+
+    def recorded(seeds: list[int]):
+        worker = RecordingWorker(plan, None, SUCCESS_HOLD_STEPS, False)
+        assert worker.start()[1] is None
+        try:
+            return [worker.record(seed) for seed in seeds][-1]
+        finally:
+            worker.env.close()
+
+    after_another, alone = recorded([0, 6]), recorded([6])
+    assert after_another.success and alone.success
+    np.testing.assert_array_equal(after_another.actions, alone.actions)
+    np.testing.assert_array_equal(after_another.obs["state"], alone.obs["state"])
+    np.testing.assert_array_equal(after_another.obs["xyz"], alone.obs["xyz"])

@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from actors.experts.motion import ExpertGaveUp
+from common.envs.factory import fresh_scene
 
 SOURCE_CONTROL_MODE = "pd_joint_pos"  # the control mode of the official ManiSkill2 demos
 # Steps success must hold before a demo ends: the policy learns from them to stay at the goal, still.
@@ -75,7 +76,7 @@ def run_episode(
 ) -> EpisodeOutcome:
     """Reset to ``seed`` and let the expert act until success holds, time runs out, or it gives up."""
     started = time.perf_counter()
-    env.reset(seed=seed)
+    env.reset(seed=seed, options=fresh_scene())  # a new scene, as ProcessedEnv's seeded reset: no carry-over
     limit = time_limit(env) if max_steps is None else max_steps
     if limit is None:
         raise ValueError("the env has no time limit; pass max_steps")

@@ -132,6 +132,11 @@ def make_raw_env(config: EnvConfig, shared_vertex_robot: bool = True, **override
     return env
 
 
+def fresh_scene(options: dict | None = None) -> dict:
+    """Reset options that rebuild the scene (``ProcessedEnv.reset`` says why), over ``options``."""
+    return {"reconfigure": True, **(options or {})}
+
+
 def honour_shadow_setting() -> None:
     """Make ManiSkill2's soft-body envs cast shadows only when given ``enable_shadow`` (their own lighting
     casts one whatever it says)."""
@@ -179,8 +184,13 @@ class ProcessedEnv(gym.Wrapper):
         self.last_raw_obs: dict | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A seeded reset rebuilds the scene (ManiSkill2's ``reconfigure``), so that a seed means one
+        episode whatever the env played before: after a plain reset PhysX keeps state from the last
+        episode (PickCube-v0's expert episode for seed 6 differed from step 34 on, at the grasp, when
+        seed 0 had run before it). It costs about 0.1 s on PickCube-v0 and 1 s on Fill-v0."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+            options = fresh_scene(options)
         raw, info = self.env.reset(seed=seed, options=options)
         return self._process(raw), info
 

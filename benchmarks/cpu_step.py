@@ -32,7 +32,6 @@ import argparse
 import ctypes
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -40,10 +39,11 @@ import time
 
 import numpy as np
 
+from common.cpu_info import cpu_name
 from common.envs.cpu_path import SPEEDUPS_OFF_VARIABLE
 from common.envs.factory import SOFT_BODY_TASKS
 from common.envs.kernel_flags import BUILD_VARIABLE, choose_build, cpu_features
-from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
+from common.envs.levels import synthetic_level_dir
 
 CONFIGURATIONS = {  # name: (kernel build, speedups off, shadows)
     "today": ("portable", "contacts,launch,sync", True),
@@ -55,7 +55,6 @@ CONFIGURATIONS = {  # name: (kernel build, speedups off, shadows)
 }
 TARGETS = {"Fill-v0": 1.5, "Hang-v0": 1.7, "Excavate-v0": 1.5, "Pour-v0": 1.5}
 """Issue 40's whole-step targets (today / everything on); Pinch-v0 and Write-v0 have none."""
-SYNTHETIC_LEVELS = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
 
 
 def traced(task: str, configuration: str, steps: int, level_dir: str | None) -> dict:
@@ -111,16 +110,6 @@ def launch_overhead(launches: int = 3000) -> dict[str, float]:
     return {name: value - native for name, value in timings.items()}
 
 
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(SOFT_BODY_TASKS), choices=SOFT_BODY_TASKS)
@@ -133,8 +122,7 @@ def main() -> None:
     names = list(CONFIGURATIONS)
     with tempfile.TemporaryDirectory() as levels:
         for task in args.tasks:
-            level_dir = str(SYNTHETIC_LEVELS[task](f"{levels}/{task}", count=1)) if task in SYNTHETIC_LEVELS \
-                else None
+            level_dir = synthetic_level_dir(task, f"{levels}/{task}")
             best: dict[str, tuple[float, float]] = {}
             digests: dict[str, list[str]] = {}
             for round_index in range(args.rounds):

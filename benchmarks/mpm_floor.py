@@ -26,12 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from common.envs.factory import SOFT_BODY_TASKS
-from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
+from common.envs.levels import synthetic_level_dir
 
 P2G_FLOPS, G2P_FLOPS = 2450, 1150
 """Floating-point operations per particle and substep (issue 40's count)."""
 TARGET_RATIO = 1.3
-SYNTHETIC_LEVELS = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
 SCALAR_PROBE = r"""
 #include <cstdio>
 #include <ctime>
@@ -109,8 +108,7 @@ def main() -> None:
           f"{'ratio':>6}")
     with tempfile.TemporaryDirectory() as levels:
         for task in args.tasks:
-            level_dir = str(SYNTHETIC_LEVELS[task](f"{levels}/{task}", count=1)) if task in SYNTHETIC_LEVELS \
-                else None
+            level_dir = synthetic_level_dir(task, f"{levels}/{task}")
             p2g, g2p, particles, substeps = kernel_seconds(task, args.steps, level_dir)
             floor = particles * substeps * (P2G_FLOPS + G2P_FLOPS) / rate
             ratio = (p2g + g2p) / floor

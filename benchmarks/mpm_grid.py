@@ -26,12 +26,11 @@ os.environ.setdefault("LP_NUM_THREADS", "1")  # as in the env actors: one softwa
 
 from common.envs import EnvConfig, make_env  # noqa: E402
 from common.envs.factory import SOFT_BODY_TASKS  # noqa: E402
-from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels  # noqa: E402
+from common.envs.levels import synthetic_level_dir  # noqa: E402
 from common.envs.mpm_grid import CLEAR_KERNEL, GRID_KERNELS  # noqa: E402
 
 SEED = 5
 TARGET_RATIO = 1.0  # never slower than the full grid
-SYNTHETIC_LEVELS = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
 
 
 def play(env, launch, actions: np.ndarray) -> dict:
@@ -82,8 +81,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     with tempfile.TemporaryDirectory() as scratch:  # Pinch-v0 and Write-v0 play a synthetic level
         for task in args.tasks:
-            make_level = SYNTHETIC_LEVELS.get(task)
-            level_dir = str(make_level(Path(scratch) / task, count=1)) if make_level else None
+            level_dir = synthetic_level_dir(task, Path(scratch) / task)
             rows.append((task, *compare(task, args.steps, args.rounds, level_dir)))
     print(f"\n{'task':<12} {'full s/step':>11} {'grid s':>7} {'trimmed s/step':>14} {'grid s':>7} "
           f"{'ratio':>6} {'bit-identical':>13}  target: bit-identical, ratio >= {TARGET_RATIO}")

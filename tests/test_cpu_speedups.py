@@ -23,6 +23,7 @@ from common.envs.kernel_flags import (
     choose_build,
     cpu_features,
 )
+from common.envs.levels import synthetic_level_dir
 from common.envs.mpm_contacts import (
     CLEARANCE,
     GEO_BOX,
@@ -143,14 +144,6 @@ def test_shape_reaches_describe_each_kind_of_shape():
 SOFT_BODY_TASKS = ["Fill-v0", "Hang-v0", "Excavate-v0", "Pour-v0", "Pinch-v0", "Write-v0"]
 
 
-def synthetic_level_dir(task: str, tmp_path) -> str | None:
-    """A synthetic level for Pinch-v0 and Write-v0 (no downloaded assets here), None for the others."""
-    from common.envs.levels import write_synthetic_pinch_levels, write_synthetic_write_levels
-
-    writers = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
-    return str(writers[task](tmp_path / "levels", count=1)) if task in writers else None
-
-
 def played_digests(env, steps: int) -> list[str]:
     from common.envs.physics_trace import ACTION_SCALE, state_digest
 
@@ -170,7 +163,7 @@ def test_trimmed_contact_launches_give_the_steps_of_full_ones_bit_for_bit(task, 
     from common.envs import EnvConfig, make_env
     from common.envs.mpm_contacts import ContactTrimmedLaunch
 
-    level_dir = synthetic_level_dir(task, tmp_path)
+    level_dir = synthetic_level_dir(task, tmp_path / "levels")
     env = make_env(EnvConfig(task=task, sim_device="cpu", n_points=256, level_dir=level_dir))
     contacts = sys.modules["warp_maniskill.mpm.mpm_simulator"].wp.launch._launch
     try:
@@ -213,7 +206,7 @@ def test_the_fast_cpu_path_gives_the_steps_of_maniskill2s_own_bit_for_bit(task, 
     own launches), one process each, since a process builds and loads its kernels once."""
     from common.envs.cpu_path import SPEEDUPS
 
-    level_dir = synthetic_level_dir(task, tmp_path)
+    level_dir = synthetic_level_dir(task, tmp_path / "levels")
     reference = traced_digests(task, "portable", ",".join(SPEEDUPS), level_dir)
     fast = traced_digests(task, "auto", "", level_dir)
     assert len(reference) == 4 and len(set(reference)) == 4

@@ -117,9 +117,9 @@ def played(env, actions, seed: int) -> list[dict[str, np.ndarray]]:
 @pytest.mark.parametrize("task", ["Fill-v0", "Pinch-v0"])  # an adaptive grid and a fixed one
 def test_trimmed_grid_launches_give_the_steps_of_full_ones_bit_for_bit(task, tmp_path):
     from common.envs import EnvConfig, make_env
-    from common.envs.levels import write_synthetic_pinch_levels
+    from common.envs.levels import synthetic_level_dir
 
-    level_dir = str(write_synthetic_pinch_levels(tmp_path / "pinch", count=1)) if task == "Pinch-v0" else None
+    level_dir = synthetic_level_dir(task, tmp_path / "pinch")
     env = make_env(EnvConfig(task=task, sim_device="cpu", obs_frame="world", n_points=256,
                              level_dir=level_dir))
     launch = sys.modules["warp_maniskill.mpm.mpm_simulator"].wp.launch

@@ -13,7 +13,7 @@ import warp as wp
 
 REACH_ALWAYS = wp.constant(0)
 REACH_PRIMITIVE = wp.constant(1)
-INDEX_SPARE = wp.constant(1.0e-3)  # mpm_contacts.INDEX_SPARE
+INDEX_SPARE = wp.constant(1.0e-3)  # cells a particle must lie outside a volume's box (rounding ~1e-5)
 
 
 @wp.func

@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from common.cpu_info import CPUINFO, cpuinfo_field
 from common.envs.errors import EnvError
 
 PORTABLE_FLAGS = ("-O3", "-DNDEBUG", "-DWP_CPU", "-DWP_DISABLE_CUDA=1", "-fPIC", "--std=c++14")
@@ -32,17 +33,9 @@ BUILDS = {"portable": PORTABLE_FLAGS, "x86-64-v3": X86_64_V3_FLAGS}
 BUILD_VARIABLE = "GP2E_CPU_KERNELS"
 
 
-def cpu_features(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+def cpu_features(cpuinfo: Path = CPUINFO) -> frozenset[str]:
     """The first processor's feature flags, or none where the file is missing (then: portable)."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            return frozenset(value.split())
-    return frozenset()
+    return frozenset(cpuinfo_field("flags", cpuinfo).split())
 
 
 def choose_build(features: frozenset[str], requested: str | None = None) -> str:

@@ -151,6 +151,13 @@ def write_synthetic_pinch_levels(out_dir: str | Path, count: int = 2, seed: int 
     return out_dir
 
 
+def synthetic_level_dir(task: str, out_dir: str | Path) -> str | None:
+    """One synthetic level for Pinch-v0 or Write-v0 (benchmarks and tests, where no assets are
+    downloaded) written under ``out_dir``; None for the tasks that need no level."""
+    writers = {"Pinch-v0": write_synthetic_pinch_levels, "Write-v0": write_synthetic_write_levels}
+    return str(writers[task](out_dir, count=1)) if task in writers else None
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 

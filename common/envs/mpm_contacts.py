@@ -37,9 +37,6 @@ CREATE_KERNEL = "create_soft_contacts"
 EVAL_KERNEL = "eval_soft_contacts"
 CLEARANCE = 1e-4
 """How far (m) ``d`` must exceed the particle radius for a pair to be skipped: 100x float32 rounding."""
-INDEX_SPARE = 1e-3
-"""Cells by which a particle must lie outside a volume's sampled box (float32 rounding: ~1e-5 cells);
-``contact_kernels`` holds the same value."""
 GEO_SPHERE, GEO_BOX, GEO_CAPSULE, GEO_DENSE_VOLUME = 0, 1, 2, 7
 
 
@@ -65,7 +62,7 @@ REACH_ALWAYS, REACH_PRIMITIVE, REACH_VOLUME = 0, 1, 2
 
 
 class ShapeReaches:
-    """What the marking kernel needs about a model's shapes, built once per model: per shape its kind,
+    """What the pair-listing kernel needs about a model's shapes, built once per model: per shape its kind,
     extent (grown half extents, or a volume's last sample index per axis), the affine map from its
     frame to its test coordinates, and for volumes the safe flags of each face's cells."""
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from common.cache import cache_root, run_build_step
+from common.cpu_info import cpuinfo_field
 
 logger = logging.getLogger(__name__)
 
@@ -43,13 +44,7 @@ class LayerNormReLUBuildError(RuntimeError):
 
 def cpu_feature_flags() -> str:
     """The CPU's feature flags from /proc/cpuinfo ('' where there is none): what -march=native sees."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
+    return cpuinfo_field("flags")
 
 
 def library_path() -> Path:
